@@ -1,0 +1,3 @@
+"""The ``jaxslam`` command line (see :func:`main`)."""
+
+from ._main import main as main

@@ -1,0 +1,28 @@
+"""Angle helpers."""
+
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike, Float
+
+
+def wrap_angle(theta: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
+    """Wrap angles to [-pi, pi).
+
+    ``wrap(theta) = ((theta + pi) mod 2 pi) - pi``. Elementwise, so any shape works. The
+    derivative is 1 everywhere (the jump at the wrap has measure zero).
+
+    Static arguments: none.
+    """
+    theta = jnp.asarray(theta)
+    return jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+
+
+def angle_diff(a: Float[ArrayLike, "*batch"], b: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
+    """The wrapped difference ``wrap(a - b)`` in [-pi, pi): use it for every bearing residual."""
+    return wrap_angle(jnp.asarray(a) - jnp.asarray(b))
+
+
+def rotation_matrix(theta: Float[ArrayLike, ""]) -> Float[Array, "2 2"]:
+    """The 2x2 rotation ``R(theta) = [[cos, -sin], [sin, cos]]`` (frame ``b`` to frame ``a``)."""
+    theta = jnp.asarray(theta)
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])

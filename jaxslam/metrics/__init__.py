@@ -1,0 +1,1 @@
+"""jaxslam.metrics (filled in by the foundation work)."""

@@ -1,0 +1,1 @@
+"""jaxslam.models (filled in by the foundation work)."""

@@ -1,0 +1,1 @@
+"""jaxslam.sim (filled in by the foundation work)."""
