@@ -1,0 +1,219 @@
+"""SE(2) geometry: closed forms, group identities (hypothesis), derivatives, wrap behaviour."""
+
+import math
+
+import gtsam
+import hypothesis.strategies as st
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from jax.test_util import check_grads
+
+from jaxslam import geometry as g
+
+finite = dict(allow_nan=False, allow_infinity=False)
+coord = st.floats(-50.0, 50.0, **finite)
+angle = st.floats(-math.pi, math.pi, **finite, exclude_max=True)
+# angles away from the ±π seam, where a wrapped comparison would be ambiguous by 2π
+inner_angle = st.floats(-3.0, 3.0, **finite)
+poses = st.tuples(coord, coord, angle).map(lambda t: jnp.array(t, dtype=jnp.float64))
+
+# jit once, reuse across hypothesis examples (compile time dominates otherwise)
+compose = jax.jit(g.compose)
+between = jax.jit(g.between)
+inverse = jax.jit(g.inverse)
+exp = jax.jit(g.exp)
+log = jax.jit(g.log)
+tf_from = jax.jit(g.transform_from)
+tf_to = jax.jit(g.transform_to)
+
+
+def assert_pose_close(a, b, atol=1e-9):
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_allclose(a[:2], b[:2], atol=atol, rtol=0)
+    dth = (a[2] - b[2] + np.pi) % (2 * np.pi) - np.pi
+    assert abs(dth) < atol, (a, b)
+
+
+def gtsam_pose(p):
+    return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
+
+
+def np_pose(P):
+    return np.array([P.x(), P.y(), P.theta()])
+
+
+# ---------------------------------------------------------------- closed forms and gtsam oracle
+def test_compose_closed_form():
+    a = jnp.array([1.0, 2.0, jnp.pi / 2])
+    b = jnp.array([3.0, 0.0, jnp.pi / 2])
+    # rotate (3, 0) by 90° -> (0, 3), add (1, 2); angles add to π which wraps to -π
+    assert_pose_close(g.compose(a, b), [1.0, 5.0, -np.pi])
+    assert float(g.compose(a, b)[2]) == pytest.approx(-np.pi)
+
+
+def test_wrap_angle_range():
+    th = jnp.linspace(-20.0, 20.0, 4001)
+    w = g.wrap_angle(th)
+    assert bool(jnp.all(w >= -jnp.pi)) and bool(jnp.all(w < jnp.pi))
+    np.testing.assert_allclose(np.cos(w), np.cos(th), atol=1e-12)
+    np.testing.assert_allclose(np.sin(w), np.sin(th), atol=1e-12)
+    assert float(g.wrap_angle(jnp.pi)) == pytest.approx(-np.pi)
+    assert float(g.angle_diff(3.1, -3.1)) == pytest.approx(6.2 - 2 * np.pi)
+
+
+@settings(max_examples=60, deadline=None)
+@given(poses, poses)
+def test_against_gtsam(a, b):
+    A, B = gtsam_pose(a), gtsam_pose(b)
+    assert_pose_close(compose(a, b), np_pose(A.compose(B)), atol=1e-9)
+    assert_pose_close(between(a, b), np_pose(A.between(B)), atol=1e-9)
+    assert_pose_close(inverse(a), np_pose(A.inverse()), atol=1e-9)
+    xi = np.asarray(log(a))
+    if abs(float(a[2])) < np.pi - 1e-9:  # on the seam gtsam says +π where we say -π
+        # gtsam switches to a cruder series below |θ| ~ 1e-5 (errors ~1e-8 · |t|)
+        np.testing.assert_allclose(xi, gtsam.Pose2.Logmap(A), atol=1e-7)
+    assert_pose_close(exp(jnp.asarray(xi)), np_pose(gtsam.Pose2.Expmap(xi)), atol=1e-7)
+    p = np.asarray(b[:2])
+    np.testing.assert_allclose(tf_from(a, b[:2]), A.transformFrom(gtsam.Point2(*p)), atol=1e-9)
+    np.testing.assert_allclose(tf_to(a, b[:2]), A.transformTo(gtsam.Point2(*p)), atol=1e-9)
+
+
+# ---------------------------------------------------------------- group identities (properties)
+@settings(max_examples=80, deadline=None)
+@given(poses, poses)
+def test_between_inverts_compose(a, d):
+    assert_pose_close(between(a, compose(a, d)), d, atol=1e-8)
+    assert_pose_close(compose(a, between(a, d)), d, atol=1e-8)
+
+
+@settings(max_examples=80, deadline=None)
+@given(poses, poses, poses)
+def test_compose_associative(a, b, c):
+    assert_pose_close(compose(compose(a, b), c), compose(a, compose(b, c)), atol=1e-8)
+
+
+@settings(max_examples=80, deadline=None)
+@given(poses)
+def test_inverse_identities(a):
+    assert_pose_close(compose(a, inverse(a)), [0.0, 0.0, 0.0])
+    assert_pose_close(compose(inverse(a), a), [0.0, 0.0, 0.0])
+    assert_pose_close(inverse(inverse(a)), a)
+    assert_pose_close(between(a, a), [0.0, 0.0, 0.0])
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.tuples(coord, coord, inner_angle).map(lambda t: jnp.array(t, dtype=jnp.float64)))
+def test_log_exp_roundtrip(xi):
+    np.testing.assert_allclose(log(exp(xi)), xi, atol=1e-8)
+
+
+@settings(max_examples=80, deadline=None)
+@given(poses)
+def test_exp_log_roundtrip(a):
+    assert_pose_close(exp(log(a)), a, atol=1e-8)
+
+
+@settings(max_examples=80, deadline=None)
+@given(poses, st.tuples(coord, coord).map(lambda t: jnp.array(t, dtype=jnp.float64)))
+def test_transform_to_inverts_transform_from(a, p):
+    np.testing.assert_allclose(tf_to(a, tf_from(a, p)), p, atol=1e-8)
+    # transform_to(a, p) == transform_from(a⁻¹, p)
+    np.testing.assert_allclose(tf_to(a, p), tf_from(inverse(a), p), atol=1e-8)
+
+
+@pytest.mark.parametrize("w", [0.0, 1e-12, 1e-7, -1e-7, 9.99e-5, 1.01e-4, 0.3, -2.0, 3.1])
+def test_exp_log_branches_match_series(w):
+    """Both branches agree with gtsam on each side of the Taylor threshold and at 0."""
+    xi = np.array([0.7, -1.3, w])
+    np.testing.assert_allclose(g.exp(jnp.asarray(xi)), np_pose(gtsam.Pose2.Expmap(xi)), atol=1e-13)
+    P = gtsam.Pose2(0.7, -1.3, w)
+    np.testing.assert_allclose(g.log(jnp.array([0.7, -1.3, w])), gtsam.Pose2.Logmap(P), atol=1e-13)
+
+
+def test_log_near_pi_is_finite_and_inverts():
+    # at the ±π seam the tangent vector jumps (θ by 2π, the translation part with it), but both
+    # sides are finite and exp maps each back to its own pose
+    for th in (np.pi - 1e-9, -np.pi + 1e-9, -np.pi):
+        T = jnp.array([1.0, 0.5, th])
+        xi = g.log(T)
+        assert bool(jnp.all(jnp.isfinite(xi)))
+        assert_pose_close(g.exp(xi), T, atol=1e-8)
+
+
+def test_bad_shape_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        g.compose(jnp.zeros(2), jnp.zeros(3))
+    with pytest.raises(ValueError, match="tangent"):
+        g.exp(jnp.zeros(4))
+
+
+# ---------------------------------------------------------------- derivatives, jit, vmap
+FUNCS = {
+    "compose": (g.compose, 2),
+    "between": (g.between, 2),
+    "inverse": (g.inverse, 1),
+    "exp": (g.exp, 1),
+    "log": (g.log, 1),
+    "transform_from": (g.transform_from, 2),
+    "transform_to": (g.transform_to, 2),
+}
+
+
+def _args(name, theta):
+    a = jnp.array([0.4, -1.2, theta])
+    b = jnp.array([1.0, 0.5, 0.2])
+    if name.startswith("transform"):
+        return (a, jnp.array([2.0, -0.7]))
+    return (a, b)[: FUNCS[name][1]]
+
+
+# generic point, the Taylor branch, exactly zero, near the ±π wrap, and on it. Finite
+# differences (check_grads) must not straddle the wrap, where the wrapped angle jumps by 2π, so
+# they run only at points further than their step from ±π; jacfwd/jacrev run everywhere.
+THETAS = [0.7, 1e-7, 0.0, np.pi - 1e-2, -np.pi + 1e-2, np.pi - 1e-12, -np.pi]
+
+
+@pytest.mark.parametrize("theta", THETAS)
+@pytest.mark.parametrize("name", sorted(FUNCS))
+def test_derivatives(name, theta):
+    f, _ = FUNCS[name]
+    args = _args(name, theta)
+    if abs(theta) < np.pi - 1e-3:
+        check_grads(f, args, order=2, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+    for k in range(len(args)):
+        jf = jax.jacfwd(f, argnums=k)(*args)
+        jr_ = jax.jacrev(f, argnums=k)(*args)
+        assert bool(jnp.all(jnp.isfinite(jf)))
+        np.testing.assert_allclose(jf, jr_, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", sorted(FUNCS))
+def test_jit_and_vmap_agree(name):
+    f, _ = FUNCS[name]
+    rng = np.random.default_rng(3)
+    batch = []
+    for th in [0.3, 1e-9, 0.0, np.pi - 1e-9, -np.pi]:
+        args = _args(name, th)
+        batch.append(tuple(jnp.asarray(x + 0.1 * rng.standard_normal(x.shape)) for x in args))
+    stacked = tuple(jnp.stack(col) for col in zip(*batch))
+    out_vmap = jax.jit(jax.vmap(f))(*stacked)
+    for i, args in enumerate(batch):
+        eager = f(*args)
+        np.testing.assert_allclose(jax.jit(f)(*args), eager, atol=1e-12)
+        np.testing.assert_allclose(out_vmap[i], eager, atol=1e-12)
+    assert bool(jnp.all(jnp.isfinite(out_vmap)))
+
+
+def test_float32_works():
+    a = jnp.array([0.4, -1.2, 1e-5], dtype=jnp.float32)
+    b = jnp.array([1.0, 0.5, 0.2], dtype=jnp.float32)
+    for f in (g.compose, g.between):
+        assert f(a, b).dtype == jnp.float32
+    xi = g.log(a)
+    assert xi.dtype == jnp.float32
+    np.testing.assert_allclose(g.exp(xi), a, atol=1e-5)
+    grad = jax.grad(lambda p: jnp.sum(g.log(p)))(a)
+    assert bool(jnp.all(jnp.isfinite(grad)))
