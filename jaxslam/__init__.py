@@ -1,13 +1,20 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
-Sub-namespaces: ``geometry``, ``models``, ``sim``, ``io``, ``metrics``, ``plot`` (imported lazily,
+Sub-namespaces: ``geometry``, ``models``, ``filters``, ``sim``, ``io``, ``metrics``, ``plot`` (imported lazily,
 it pulls in matplotlib), ``cli``.
 
 float64: jaxslam never flips ``jax_enable_x64`` on import. Call :func:`enable_x64` (or set
 ``JAX_ENABLE_X64=1``) before creating arrays when you need double precision; the CLI does so.
 """
 
-from . import geometry as geometry, io as io, metrics as metrics, models as models, sim as sim
+from . import (
+    filters as filters,
+    geometry as geometry,
+    io as io,
+    metrics as metrics,
+    models as models,
+    sim as sim,
+)
 from ._config import enable_x64 as enable_x64
 
 __version__ = "0.1.0"
