@@ -32,6 +32,7 @@ from ._scenario import (
     default_landmark_config as default_landmark_config,
     simulate as simulate,
     to_load2d as to_load2d,
+    to_pose_graph as to_pose_graph,
 )
 from ._trajectory import (
     Trajectory as Trajectory,
@@ -72,4 +73,5 @@ __all__ = [
     "simulate",
     "simulate_laser_run",
     "to_load2d",
+    "to_pose_graph",
 ]

@@ -270,3 +270,59 @@ def to_load2d(run: LandmarkRun, *, include_outliers: bool = False) -> Load2DArra
         z=z,
         sigma=sigma,
     )
+
+
+def to_pose_graph(run: LandmarkRun, *, include_outliers: bool = False):
+    """A simulated run as an :class:`jaxslam.io.PoseGraph2D` (host side, NumPy), ready for
+    :func:`jaxslam.io.write_load2d` (so gtsam's ``load2D`` and the CLI can read it) or
+    :func:`jaxslam.io.write_g2o` after conversion of the sightings.
+
+    Poses ``0..T`` with ids ``0..T``, odometry edges ``t -> t + 1`` with the noisy increments and
+    information ``run.odometry_cov⁻¹``; initial poses chain the noisy odometry (what a reader
+    without vertices reconstructs); landmarks ``0..L-1`` (their own id namespace, as in load2D)
+    initialised from their first sighting; range-bearing measurements from :func:`to_load2d`
+    with information ``diag(1/σ_r², 1/σ_b²)``. ``has_vertices=False``. Landmarks never seen are
+    left out.
+    """
+    from .. import geometry, io, models
+
+    arrays = to_load2d(run, include_outliers=include_outliers)
+    odo = arrays.odom_z
+    x = np.asarray(run.poses[0], dtype=np.float64)
+    poses = [x]
+    for k in range(odo.shape[0]):
+        x = np.asarray(geometry.compose(x, odo[k]), dtype=np.float64)
+        poses.append(x)
+    poses_arr = np.stack(poses)
+    seen = np.unique(arrays.landmark)
+    index_of = {int(l): k for k, l in enumerate(seen.tolist())}
+    first = {}
+    for m, l in enumerate(arrays.landmark.tolist()):
+        first.setdefault(int(l), m)
+    landmarks = np.stack(
+        [
+            np.asarray(models.inverse_range_bearing(poses_arr[arrays.pose[first[int(l)]]], arrays.z[first[int(l)]]))
+            for l in seen.tolist()
+        ]
+    ) if seen.size else np.zeros((0, 2))
+    info = np.linalg.inv(arrays.odom_cov)
+    info = 0.5 * (info + np.swapaxes(info, -1, -2))
+    obs_info = np.zeros((arrays.z.shape[0], 2, 2))
+    obs_info[:, 0, 0] = 1.0 / arrays.sigma[:, 0] ** 2
+    obs_info[:, 1, 1] = 1.0 / arrays.sigma[:, 1] ** 2
+    return io.PoseGraph2D(
+        pose_ids=np.arange(poses_arr.shape[0]),
+        poses=poses_arr,
+        i=arrays.odom_i,
+        j=arrays.odom_j,
+        z=odo,
+        info=info,
+        has_vertices=False,
+        landmark_ids=seen.astype(np.int64),
+        landmarks=landmarks,
+        obs_pose=arrays.pose.astype(np.int64),
+        obs_landmark=np.array([index_of[int(l)] for l in arrays.landmark.tolist()], dtype=np.int64),
+        obs_z=arrays.z,
+        obs_info=obs_info,
+        obs_kind=np.full(arrays.z.shape[0], io.OBS_RANGE_BEARING, dtype=np.int64),
+    )

@@ -1,0 +1,139 @@
+"""The command line: shape (`COMMAND ... --out DIR [--json]`), files, exit codes, JSON on stdout."""
+
+import json
+import os
+import subprocess
+import sys
+
+import gtsam
+import jax.random as jr
+import numpy as np
+import pytest
+
+from jaxslam import geometry, io, sim
+from jaxslam.cli import main
+
+
+def last_json(out: str) -> dict:
+    lines = [l for l in out.splitlines() if l.strip()]
+    return json.loads(lines[-1])
+
+
+def test_demo_writes_figures_and_json(tmp_path, capsys):
+    rc = main(["demo", "--out", str(tmp_path / "d"), "--steps", "40", "--seed", "3", "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = last_json(cap.out)
+    assert res["steps"] == 40 and res["seed"] == 3
+    for name in res["figures"]:
+        p = tmp_path / "d" / name
+        assert p.is_file() and p.stat().st_size > 10_000, name
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "demo:" in cap.err  # progress/log lines on stderr, not stdout
+    assert {"seconds", "compile_seconds"} <= set(res)
+
+    # independent recomputation of the dead-reckoning end error with numpy chaining
+    import dataclasses
+
+    cfg = dataclasses.replace(sim.default_landmark_config(), num_steps=40)
+    run = sim.simulate(cfg, key=jr.key(3))
+    x = np.asarray(run.poses[0])
+    for u in np.asarray(run.odometry):
+        c, s = np.cos(x[2]), np.sin(x[2])
+        x = np.array([x[0] + c * u[0] - s * u[1], x[1] + s * u[0] + c * u[1], x[2] + u[2]])
+    err = np.linalg.norm(x[:2] - np.asarray(run.poses[-1, :2]))
+    assert res["final_position_error_m"] == pytest.approx(err, rel=1e-9)
+    assert res["final_sigma_xy_m"] > 0
+
+
+def test_simulate_writes_a_file_gtsam_reads(tmp_path, capsys):
+    out = tmp_path / "s"
+    rc = main(["simulate", "--out", str(out), "--steps", "30", "--json", "--quiet"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = last_json(cap.out)
+    assert cap.err == ""  # --quiet
+    graph, initial = gtsam.load2D(str(out / "run.txt"))
+    assert graph.size() == res["odometry_edges"] + res["sightings"]
+    assert res["odometry_edges"] == 30 and res["poses"] == 31
+    truth = io.read_tum(out / "truth.tum")
+    import dataclasses
+
+    run = sim.simulate(dataclasses.replace(sim.default_landmark_config(), num_steps=30), key=jr.key(0))
+    np.testing.assert_allclose(truth.pose, np.asarray(run.poses), atol=1e-9)
+    ours = io.read_load2d(out / "run.txt")
+    # the file's odometry chains to the same initial guess as composing the noisy increments
+    x = np.asarray(run.poses[0])
+    for u in np.asarray(run.odometry):
+        x = np.asarray(geometry.compose(x, u))
+    np.testing.assert_allclose(ours.poses[-1], x, atol=1e-9)
+    header, *rows = (out / "landmarks.csv").read_text().splitlines()
+    assert header == "id,x,y" and len(rows) == res["landmarks"]
+
+
+def test_inspect_counts_and_bad_input_exit_codes(tmp_path, capsys):
+    good = tmp_path / "g.g2o"
+    good.write_text(
+        "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nVERTEX_SE2 2 2 0 0\n"
+        "EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nEDGE_SE2 1 2 1 0 0 1 0 0 1 0 1\n"
+        "EDGE_SE2 0 2 2 0 0 1 0 0 1 0 1\n"
+    )
+    rc = main(["inspect", str(good), "--out", str(tmp_path / "o"), "--json", "--plot"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = last_json(cap.out)
+    assert (res["poses"], res["edges"], res["odometry_edges"], res["loop_closures"]) == (3, 3, 2, 1)
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["poses"] == 3
+    assert (tmp_path / "o" / "input.png").stat().st_size > 0
+
+    bad = tmp_path / "bad.g2o"
+    bad.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 zero 0\n")
+    rc = main(["inspect", str(bad), "--out", str(tmp_path / "o2")])
+    cap = capsys.readouterr()
+    assert rc == 1
+    assert f"{bad}:2:" in cap.err and cap.out == ""
+
+    rc = main(["inspect", str(tmp_path / "missing.g2o"), "--out", str(tmp_path / "o3")])
+    assert rc == 1 and "file not found" in capsys.readouterr().err
+
+    odd = tmp_path / "data.xyz"
+    odd.write_text("1 2 3\n")
+    rc = main(["inspect", str(odd), "--out", str(tmp_path / "o4")])
+    assert rc == 2 and "--format" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        [],  # no command
+        ["demo"],  # --out missing
+        ["demo", "--out", "x", "--steps", "0"],
+        ["nosuchcommand", "--out", "x"],
+        ["inspect", "--out", "x"],  # INPUT missing
+    ],
+)
+def test_usage_errors_exit_2(argv, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert capsys.readouterr().out == ""
+
+
+def test_out_must_be_a_directory(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("")
+    assert main(["simulate", "--out", str(f), "--steps", "2"]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
+def test_console_entry_point_json_is_last_stdout_line(tmp_path):
+    """The installed entry point (as `python -m jaxslam`) keeps stdout parseable."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    p = subprocess.run(
+        [sys.executable, "-m", "jaxslam", "simulate", "--out", str(tmp_path / "s"), "--steps", "5", "--json"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert p.returncode == 0, p.stderr
+    assert last_json(p.stdout)["odometry_edges"] == 5
+    assert "simulate:" in p.stderr
+    help_ = subprocess.run([sys.executable, "-m", "jaxslam", "--help"], capture_output=True, text=True, timeout=120)
+    assert help_.returncode == 0 and "demo" in help_.stdout and "inspect" in help_.stdout
