@@ -20,3 +20,21 @@ from ._toro import read_toro as read_toro
 
 # --- sensor logs and trajectories (MRCLAM, CARMEN, relations, TUM, Bailey maps) ---
 # (block owned by the sensor IO work)
+from ._bailey import BaileyMap as BaileyMap, read_bailey_map as read_bailey_map
+from ._carmen import (
+    CarmenLog as CarmenLog,
+    CarmenOdometry as CarmenOdometry,
+    GfsMatches as GfsMatches,
+    LaserScans as LaserScans,
+    beam_angles as beam_angles,
+    no_return_mask as no_return_mask,
+    read_carmen as read_carmen,
+    read_gfs_matches as read_gfs_matches,
+)
+from ._mrclam import (
+    MrclamData as MrclamData,
+    read_mrclam as read_mrclam,
+    swap_mrclam_landmarks as swap_mrclam_landmarks,
+)
+from ._relations import Relations as Relations, read_relations as read_relations
+from ._tum import TumTrajectory as TumTrajectory, read_tum as read_tum, write_tum as write_tum
