@@ -10,17 +10,15 @@ work adds one figure per estimator.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from typing import Any
 
-from ._common import Command, Context, UsageError
+from ._common import Command, Context
+from ._scenario import add_scenario_arguments, scenario_config
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the simulation (default 0)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="number of time steps (default: the scenario's 150, about one lap)")
+    add_scenario_arguments(p)
 
 
 def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
@@ -31,11 +29,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
 
     from .. import filters, metrics, models, plot, sim
 
-    if args.steps is not None and args.steps < 1:
-        raise UsageError(f"--steps must be >= 1, got {args.steps}")
-    config = sim.default_landmark_config()
-    if args.steps is not None:
-        config = dataclasses.replace(config, num_steps=args.steps)
+    config = scenario_config(args)
 
     @jax.jit
     def pipeline(key):

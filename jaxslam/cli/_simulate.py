@@ -5,15 +5,14 @@ id) and ``landmarks.csv`` (true landmark positions, ``id,x,y``)."""
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from typing import Any
 
-from ._common import Command, Context, UsageError
+from ._common import Command, Context
+from ._scenario import add_scenario_arguments, scenario_config
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
-    p.add_argument("--steps", type=int, default=None, help="time steps (default: the scenario's)")
+    add_scenario_arguments(p)
 
 
 def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
@@ -22,11 +21,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
 
     from .. import io, sim
 
-    if args.steps is not None and args.steps < 1:
-        raise UsageError(f"--steps must be >= 1, got {args.steps}")
-    config = sim.default_landmark_config()
-    if args.steps is not None:
-        config = dataclasses.replace(config, num_steps=args.steps)
+    config = scenario_config(args)
     run = sim.simulate(config, key=jr.key(args.seed))
     graph = sim.to_pose_graph(run)
     io.write_load2d(ctx.path("run.txt"), graph)
