@@ -1,6 +1,7 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
-Sub-namespaces: ``geometry``, ``models``, ``filters``, ``sim``, ``io``, ``metrics``, ``plot`` (imported lazily,
+Sub-namespaces: ``geometry``, ``models``, ``filters``, ``sim``, ``io``, ``metrics``, ``plot``
+(imported lazily,
 it pulls in matplotlib), ``cli``.
 
 float64: jaxslam never flips ``jax_enable_x64`` on import. Call :func:`enable_x64` (or set

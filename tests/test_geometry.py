@@ -64,6 +64,41 @@ def test_wrap_angle_range():
     assert float(g.angle_diff(3.1, -3.1)) == pytest.approx(6.2 - 2 * np.pi)
 
 
+def test_wrap_angle_never_returns_plus_pi():
+    # ((θ + π) mod 2π) − π rounds to exactly +π for θ one ulp below −π: θ + π is a tiny negative
+    # number whose mod 2π rounds up to 2π. The half-open range [−π, π) must hold there too.
+    below = np.nextafter(-np.pi, -np.inf)  # -3.1415926535897936
+    near = np.array([below, np.nextafter(below, -np.inf), 3.1415926535897927, np.pi, -np.pi])
+    w = np.asarray(g.wrap_angle(jnp.asarray(near)))
+    assert np.all(w >= -np.pi) and np.all(w < np.pi), w
+    # same angle on the circle: within a few ulps of θ modulo 2π
+    np.testing.assert_allclose(np.cos(w), np.cos(near), atol=1e-15)
+    np.testing.assert_allclose(np.sin(w), np.sin(near), atol=1e-15)
+    assert float(g.wrap_angle(below)) == pytest.approx(-np.pi, abs=1e-15)
+    # the derivative is still 1 at the corrected point (and next to it)
+    for th in (below, 3.1415926535897927, 0.3):
+        assert float(jax.grad(g.wrap_angle)(th)) == 1.0
+    # float32 (x64 off in library users): the same guard, on the float32 value of π
+    w32 = np.asarray(g.wrap_angle(jnp.asarray(near, dtype=jnp.float32)))
+    pi32 = np.float32(np.pi)
+    assert w32.dtype == np.float32 and np.all(w32 >= -pi32) and np.all(w32 < pi32), w32
+
+
+def test_bearing_wrap_regression_from_hypothesis():
+    # tests/test_models.py's round trip found this: bearing b = 3.1415926535897927 at θ = 1
+    # gives wrap(atan2(dy, dx) − θ) with the argument one ulp below −π, which used to wrap to +π.
+    from jaxslam import models
+
+    x = jnp.array([0.0, 0.0, 1.0])
+    b = 3.1415926535897927
+    p = jnp.array([0.5 * math.cos(1.0 + b), 0.5 * math.sin(1.0 + b)])  # oracle: closed form
+    z = models.range_bearing(x, p)
+    assert -math.pi <= float(z[1]) < math.pi
+    assert abs(float(g.angle_diff(z[1], b))) < 1e-12
+    bo = float(models.bearing_only(x, p))
+    assert -math.pi <= bo < math.pi
+
+
 @settings(max_examples=60, deadline=None)
 @given(poses, poses)
 def test_against_gtsam(a, b):

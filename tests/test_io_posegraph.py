@@ -118,7 +118,8 @@ def test_counts_2d(datasets, name):
     assert g.num_landmarks == 0 and g.num_obs == 0
     assert np.all(np.isfinite(g.poses)) and np.all(np.isfinite(g.z))
     assert np.all(g.poses[:, 2] >= -math.pi) and np.all(g.poses[:, 2] < math.pi)
-    # every information matrix is PD (INTEL's eigenvalue ratios ~4e-12 included) and sqrt_info whitens
+    # every information matrix is PD (INTEL's eigenvalue ratios ~4e-12 included) and sqrt_info
+    # whitens
     L = g.sqrt_info
     assert np.allclose(np.swapaxes(L, -1, -2) @ L, g.info, rtol=1e-10, atol=0)
     assert np.all(np.tril(L, -1) == 0)
@@ -159,8 +160,14 @@ def test_toro_equals_derived_g2o(datasets, stem):
 
 def test_toro_information_order_by_hand(tmp_path):
     # TORO: xx xy yy tt xt yt ; g2o: xx xy xt yy yt tt
-    p = _write(tmp_path, "a.graph", "VERTEX2 0 0 0 0\nVERTEX2 1 1 0 0\nEDGE2 0 1 1 0 0 10 1 20 30 2 3\n")
-    q = _write(tmp_path, "a.g2o", "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 10 1 2 20 3 30\n")
+    p = _write(
+        tmp_path, "a.graph", "VERTEX2 0 0 0 0\nVERTEX2 1 1 0 0\nEDGE2 0 1 1 0 0 10 1 20 30 2 3\n"
+    )
+    q = _write(
+        tmp_path,
+        "a.g2o",
+        "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 10 1 2 20 3 30\n",
+    )
     want = np.array([[10.0, 1, 2], [1, 20, 3], [2, 3, 30]])
     assert np.array_equal(io.read_toro(p).info[0], want)
     assert np.array_equal(io.read_g2o(q).info[0], want)
@@ -195,7 +202,9 @@ def test_toro_matches_gtsam_load2D(datasets, name):
     assert np.array_equal(ids, g.edge_ids)
     np.testing.assert_allclose(z[:, :2], g.z[:, :2], atol=1e-12)
     assert _info_close(info, g.info)
-    np.testing.assert_allclose(gtsam.utilities.extractPose2(values)[:, :2], g.poses[:, :2], atol=1e-12)
+    np.testing.assert_allclose(
+        gtsam.utilities.extractPose2(values)[:, :2], g.poses[:, :2], atol=1e-12
+    )
 
 
 def test_csail_without_vertices_chains_like_gtsam(datasets):
@@ -220,7 +229,11 @@ def test_chaining_by_hand(tmp_path):
     )
     g = io.read_g2o(_write(tmp_path, "c.g2o", text))
     assert g.pose_ids.tolist() == [0, 1, 2, 5, 6]
-    np.testing.assert_allclose(g.poses, [[0, 0, 0], [1, 0, math.pi / 2], [1, 1, math.pi / 2], [0, 0, 0], [0, 2, 0]], atol=1e-15)
+    np.testing.assert_allclose(
+        g.poses,
+        [[0, 0, 0], [1, 0, math.pi / 2], [1, 1, math.pi / 2], [0, 0, 0], [0, 2, 0]],
+        atol=1e-15,
+    )
     assert g.landmark_ids.tolist() == [7]
     np.testing.assert_allclose(g.landmarks, [[1, 3]], atol=1e-15)
     assert g.obs_kind.tolist() == [io.OBS_XY] and g.obs_pose.tolist() == [2]
@@ -247,7 +260,9 @@ def test_victoria_park_matches_gtsam_load2D(datasets):
             br_keys.append([f.keys()[0], gtsam.Symbol(f.keys()[1]).index()])
             br_z.append([m.range(), m.bearing().theta()])
             br_sig.append(f.noiseModel().sigmas())
-    assert np.array_equal(np.array(br_keys), np.stack([g.pose_ids[g.obs_pose], g.landmark_ids[g.obs_landmark]], 1))
+    assert np.array_equal(
+        np.array(br_keys), np.stack([g.pose_ids[g.obs_pose], g.landmark_ids[g.obs_landmark]], 1)
+    )
     br_z = np.array(br_z)
     np.testing.assert_allclose(br_z[:, 0], g.obs_z[:, 0], rtol=1e-14)
     assert _angle_close(br_z[:, 1], g.obs_z[:, 1], 1e-14)
@@ -256,15 +271,21 @@ def test_victoria_park_matches_gtsam_load2D(datasets):
     np.testing.assert_allclose(1 / np.sqrt(g.obs_info[:, 0, 0]), br_sig[:, 1], rtol=1e-14)
     assert np.all(g.obs_info[:, 0, 1] == 0)
     # initial values: chained poses and first-sighting landmarks
-    np.testing.assert_allclose(gtsam.utilities.extractPose2(values)[:, :2], g.poses[:, :2], rtol=1e-9, atol=1e-9)
-    np.testing.assert_allclose(gtsam.utilities.extractPoint2(values), g.landmarks, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        gtsam.utilities.extractPose2(values)[:, :2], g.poses[:, :2], rtol=1e-9, atol=1e-9
+    )
+    np.testing.assert_allclose(
+        gtsam.utilities.extractPoint2(values), g.landmarks, rtol=1e-9, atol=1e-9
+    )
 
 
 def test_victoria_landmark_line_by_hand(datasets):
     # line 5: "LANDMARK 4 5 11.5387 -3.2007 0.4 0 0.4" -> σ_b = sqrt(0.04) = 0.2, σ_r = sqrt(0.4)
     g = _read(datasets / "landmark" / "victoria_park.txt")
     assert g.pose_ids[g.obs_pose[0]] == 4 and g.landmark_ids[g.obs_landmark[0]] == 5
-    np.testing.assert_allclose(g.obs_z[0], [math.hypot(11.5387, -3.2007), math.atan2(-3.2007, 11.5387)], rtol=1e-15)
+    np.testing.assert_allclose(
+        g.obs_z[0], [math.hypot(11.5387, -3.2007), math.atan2(-3.2007, 11.5387)], rtol=1e-15
+    )
     np.testing.assert_allclose(g.obs_info[0], np.diag([1 / 0.4, 1 / 0.04]), rtol=1e-12)
     # ODOMETRY covariance 0.0001 0 0 4e-06 0 4e-06 -> information diag(1e4, 2.5e5, 2.5e5)
     np.testing.assert_allclose(g.info[0], np.diag([1e4, 2.5e5, 2.5e5]), rtol=1e-12)
@@ -286,12 +307,19 @@ def test_load2d_formats_and_tags_by_hand(tmp_path):
     np.testing.assert_allclose(g.obs_info[0], np.diag([1 / 0.2**2, 1 / 0.1**2]), rtol=1e-14)
     # explicit formats: the same six numbers as an information matrix in g2o layout
     p = _write(tmp_path, "i.txt", "EDGE 0 1 1 0 0 10 1 2 20 3 30\n")
-    assert np.array_equal(io.read_load2d(p, noise_format="g2o").info[0], [[10, 1, 2], [1, 20, 3], [2, 3, 30]])
-    # TORO layout xx xy yy θθ xθ yθ: [[10, 1, 3], [1, 2, 30], [3, 30, 20]] (not PD -> error), so use a PD one
+    assert np.array_equal(
+        io.read_load2d(p, noise_format="g2o").info[0], [[10, 1, 2], [1, 20, 3], [2, 3, 30]]
+    )
+    # TORO layout xx xy yy θθ xθ yθ: [[10, 1, 3], [1, 2, 30], [3, 30, 20]] (not PD -> error),
+    # so use a PD one
     q = _write(tmp_path, "t.txt", "EDGE 0 1 1 0 0 10 1 20 30 2 3\n")
-    assert np.array_equal(io.read_load2d(q, noise_format="toro").info[0], [[10, 1, 2], [1, 20, 3], [2, 3, 30]])
+    assert np.array_equal(
+        io.read_load2d(q, noise_format="toro").info[0], [[10, 1, 2], [1, 20, 3], [2, 3, 30]]
+    )
     cov = np.array([[10.0, 1, 2], [1, 20, 3], [2, 3, 30]])
-    np.testing.assert_allclose(io.read_load2d(p, noise_format="cov").info[0], np.linalg.inv(cov), rtol=1e-12)
+    np.testing.assert_allclose(
+        io.read_load2d(p, noise_format="cov").info[0], np.linalg.inv(cov), rtol=1e-12
+    )
     with pytest.raises(DataFormatError, match="unrecognised noise layout") as e:
         io.read_load2d(p)
     assert e.value.line == 1
@@ -362,7 +390,9 @@ def _sim_graph():
     """A simulator-like graph built from plain arrays: diagonal noise, range-bearing sightings."""
     rng = np.random.default_rng(1)
     n = 6
-    z = np.stack([np.full(n - 1, 1.0), rng.normal(size=n - 1) * 0.1, rng.normal(size=n - 1) * 0.2], 1)
+    z = np.stack(
+        [np.full(n - 1, 1.0), rng.normal(size=n - 1) * 0.1, rng.normal(size=n - 1) * 0.2], 1
+    )
     return io.PoseGraph2D(
         pose_ids=np.arange(n),
         poses=np.zeros((n, 3)),
@@ -393,9 +423,16 @@ def test_load2d_writer_read_by_gtsam(tmp_path):
     np.testing.assert_allclose(info, g.info, rtol=1e-12)
     brs = [gg.at(k) for k in range(gg.size()) if isinstance(gg.at(k), gtsam.BearingRangeFactor2D)]
     assert len(brs) == 4
-    got = {(f.keys()[0], gtsam.Symbol(f.keys()[1]).index(), round(f.measured().range(), 12)): f for f in brs}
+    got = {
+        (f.keys()[0], gtsam.Symbol(f.keys()[1]).index(), round(f.measured().range(), 12)): f
+        for f in brs
+    }
     for k in range(4):
-        key = (int(g.pose_ids[g.obs_pose[k]]), int(g.landmark_ids[g.obs_landmark[k]]), round(g.obs_z[k, 0], 12))
+        key = (
+            int(g.pose_ids[g.obs_pose[k]]),
+            int(g.landmark_ids[g.obs_landmark[k]]),
+            round(g.obs_z[k, 0], 12),
+        )
         f = got[key]
         assert _angle_close(f.measured().bearing().theta(), g.obs_z[k, 1], 1e-15)
         np.testing.assert_allclose(f.noiseModel().sigmas(), [0.05, 0.3], rtol=1e-14)
@@ -405,7 +442,9 @@ def test_load2d_writer_read_by_gtsam(tmp_path):
     np.testing.assert_allclose(back.info, g.info, rtol=1e-12)
     np.testing.assert_allclose(back.obs_z, g.obs_z, rtol=1e-15)
     np.testing.assert_allclose(back.obs_info, g.obs_info, rtol=1e-12)
-    np.testing.assert_allclose(gtsam.utilities.extractPose2(values)[:, :2], back.poses[:, :2], atol=1e-12)
+    np.testing.assert_allclose(
+        gtsam.utilities.extractPose2(values)[:, :2], back.poses[:, :2], atol=1e-12
+    )
     np.testing.assert_allclose(gtsam.utilities.extractPoint2(values), back.landmarks, atol=1e-12)
 
 
@@ -422,13 +461,22 @@ def test_writers_reject_what_they_cannot_store(tmp_path):
     g = _sim_graph()
     with pytest.raises(ValueError, match="range-bearing"):
         io.write_g2o(tmp_path / "x.g2o", g)
-    full = io.PoseGraph2D(pose_ids=[0, 1], poses=np.zeros((2, 3)), i=[0], j=[1], z=[[1.0, 0, 0]], info=[[[2.0, 1, 0], [1, 2, 0], [0, 0, 1]]])
+    full = io.PoseGraph2D(
+        pose_ids=[0, 1],
+        poses=np.zeros((2, 3)),
+        i=[0],
+        j=[1],
+        z=[[1.0, 0, 0]],
+        info=[[[2.0, 1, 0], [1, 2, 0], [0, 0, 1]]],
+    )
     with pytest.raises(ValueError, match="diagonal"):
         io.write_load2d(tmp_path / "x.txt", full)
 
 
 def test_container_validates():
-    base = dict(pose_ids=[0, 1], poses=np.zeros((2, 3)), i=[0], j=[1], z=[[1.0, 0, 0]], info=[np.eye(3)])
+    base = dict(
+        pose_ids=[0, 1], poses=np.zeros((2, 3)), i=[0], j=[1], z=[[1.0, 0, 0]], info=[np.eye(3)]
+    )
     g = io.PoseGraph2D(**base)
     assert g.num_poses == 2 and g.pose_index(1) == 1 and g.poses.flags.writeable is False
     with pytest.raises(KeyError):
@@ -467,7 +515,12 @@ BAD_G2O = [
     ("float id", "VERTEX_SE2 1.0 0 0 0\n", 1, "integer"),
     ("3D file", "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\n", 1, "read_g2o_3d"),
     ("TORO tag", "VERTEX2 0 0 0 0\n", 1, "read_toro"),
-    ("overflowing chain", "EDGE_SE2 0 1 1e308 0 0 1 0 0 1 0 1\nEDGE_SE2 1 2 1e308 0 0 1 0 0 1 0 1\n", 2, "not finite"),
+    (
+        "overflowing chain",
+        "EDGE_SE2 0 1 1e308 0 0 1 0 0 1 0 1\nEDGE_SE2 1 2 1e308 0 0 1 0 0 1 0 1\n",
+        2,
+        "not finite",
+    ),
 ]
 
 
@@ -482,7 +535,12 @@ def test_bad_g2o(tmp_path, case, text, line, msg):
 
 @pytest.mark.parametrize("text", ["", "\n\n   \n", "# only a comment\n# another\n", "FIX 0\n"])
 def test_empty_files(tmp_path, text):
-    for reader, name in [(io.read_g2o, "e.g2o"), (io.read_toro, "e.graph"), (io.read_load2d, "e.txt"), (io.read_g2o_3d, "e3.g2o")]:
+    for reader, name in [
+        (io.read_g2o, "e.g2o"),
+        (io.read_toro, "e.graph"),
+        (io.read_load2d, "e.txt"),
+        (io.read_g2o_3d, "e3.g2o"),
+    ]:
         if reader is not io.read_g2o and reader is not io.read_g2o_3d and text.startswith("FIX"):
             continue
         p = _write(tmp_path, name, text)
@@ -509,7 +567,12 @@ def test_undecodable_bytes(tmp_path):
 
 BAD_TORO = [
     ("truncated", "VERTEX2 0 0 0\n", 1, "expected 5 fields"),
-    ("non-PD", "VERTEX2 0 0 0 0\nVERTEX2 1 0 0 0\nEDGE2 0 1 1 0 0 1 0 1 0 0 0\n", 3, "positive definite"),
+    (
+        "non-PD",
+        "VERTEX2 0 0 0 0\nVERTEX2 1 0 0 0\nEDGE2 0 1 1 0 0 1 0 1 0 0 0\n",
+        3,
+        "positive definite",
+    ),
     ("g2o tag", "VERTEX_SE2 0 0 0 0\n", 1, "read_g2o"),
     ("unknown", "FOO 1\n", 1, "unknown TORO tag"),
     ("duplicate", "VERTEX2 0 0 0 0\nVERTEX2 0 0 0 0\n", 2, "duplicate"),
@@ -553,8 +616,19 @@ BAD_3D = [
     ("truncated", "VERTEX_SE3:QUAT 0 0 0 0 0 0 0\n", 1, "expected 9 fields"),
     ("zero quaternion", "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 0\n", 1, "norm"),
     ("2D tag", "VERTEX_SE2 0 0 0 0\n", 1, "read_g2o"),
-    ("non-PD", "EDGE_SE3:QUAT 0 1 0 0 0 0 0 0 1 " + " ".join(["1"] * 21) + "\n", 1, "positive definite"),
-    ("undefined", "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nEDGE_SE3:QUAT 0 1 0 0 0 0 0 0 1 " + "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1\n", 2, "no VERTEX"),
+    (
+        "non-PD",
+        "EDGE_SE3:QUAT 0 1 0 0 0 0 0 0 1 " + " ".join(["1"] * 21) + "\n",
+        1,
+        "positive definite",
+    ),
+    (
+        "undefined",
+        "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nEDGE_SE3:QUAT 0 1 0 0 0 0 0 0 1 "
+        + "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1\n",
+        2,
+        "no VERTEX",
+    ),
 ]
 
 
@@ -590,7 +664,10 @@ def test_g2o_3d_matches_gtsam(datasets):
 
 def test_g2o_3d_chaining_matches_gtsam_compose(tmp_path):
     info = "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1"
-    text = f"EDGE_SE3:QUAT 0 1 1 2 3 0.1 0.2 0.3 0.9 {info}\nEDGE_SE3:QUAT 1 2 -1 0.5 2 -0.3 0.1 0.4 0.8 {info}\n"
+    text = (
+        f"EDGE_SE3:QUAT 0 1 1 2 3 0.1 0.2 0.3 0.9 {info}\n"
+        f"EDGE_SE3:QUAT 1 2 -1 0.5 2 -0.3 0.1 0.4 0.8 {info}\n"
+    )
     g = io.read_g2o_3d(_write(tmp_path, "c3.g2o", text))
     assert not g.has_vertices
 

@@ -5,8 +5,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from jaxslam import io
 from jaxslam.io import DataFormatError
@@ -21,14 +20,33 @@ READERS = {
     "load2d": (io.read_load2d, "landmark/victoria_park.txt", "head"),
 }
 
-GARBAGE = [b"\xff", b"\xc3\x28", b"\x00", b"nan", b"inf", b"-", b"1e999", b"#", b"\n", b"  ", b"\t", b"0x1F", b"+-1", b"EDGE_SE2"]
+GARBAGE = [
+    b"\xff",
+    b"\xc3\x28",
+    b"\x00",
+    b"nan",
+    b"inf",
+    b"-",
+    b"1e999",
+    b"#",
+    b"\n",
+    b"  ",
+    b"\t",
+    b"0x1F",
+    b"+-1",
+    b"EDGE_SE2",
+]
 
 mutation = st.one_of(
     st.tuples(st.just("truncate"), st.floats(0, 1)),
     st.tuples(st.just("delete_token"), st.floats(0, 1)),
     st.tuples(st.just("duplicate_token"), st.floats(0, 1)),
     st.tuples(st.just("swap_tokens"), st.floats(0, 1), st.floats(0, 1)),
-    st.tuples(st.just("insert_bytes"), st.floats(0, 1), st.sampled_from(GARBAGE) | st.binary(min_size=1, max_size=4)),
+    st.tuples(
+        st.just("insert_bytes"),
+        st.floats(0, 1),
+        st.sampled_from(GARBAGE) | st.binary(min_size=1, max_size=4),
+    ),
     st.tuples(st.just("delete_line"), st.floats(0, 1)),
     st.tuples(st.just("duplicate_line"), st.floats(0, 1)),
 )
@@ -57,7 +75,9 @@ def _apply(data: bytes, op) -> bytes:
         if not lines:
             return data
         k = pick(len(lines), op[1])
-        return b"".join(lines[:k] + ([] if kind == "delete_line" else [lines[k]] * 2) + lines[k + 1 :])
+        return b"".join(
+            lines[:k] + ([] if kind == "delete_line" else [lines[k]] * 2) + lines[k + 1 :]
+        )
     # token edits within one line keep the line structure
     lines = data.splitlines(keepends=True)
     if not lines:
@@ -103,7 +123,9 @@ def _check_valid(g):
 
 
 @pytest.mark.parametrize("name", sorted(READERS))
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
 @given(ops=st.lists(mutation, min_size=1, max_size=4))
 def test_mutated_file_parses_or_raises_dataformaterror(datasets, tmp_path, name, ops):
     reader, rel, how = READERS[name]
@@ -113,7 +135,9 @@ def test_mutated_file_parses_or_raises_dataformaterror(datasets, tmp_path, name,
     path = tmp_path / f"fuzz_{name}.txt"
     path.write_bytes(data)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # load2D's gtsam-style LANDMARK covariance warning
+        warnings.simplefilter(
+            "ignore", UserWarning
+        )  # load2D's gtsam-style LANDMARK covariance warning
         try:
             g = reader(path)
         except DataFormatError as e:

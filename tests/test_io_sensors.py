@@ -127,17 +127,31 @@ def _write_mrclam(d, *, bar=None, lm=None, odo=None, meas=None, gt=None, robot=1
     hdr = "# UTIAS header\n# format line \n"
     pairs = [(1, 5), (2, 14), (6, 72), (7, 27)]
     bar = bar if bar is not None else hdr + "".join(f"  {s} \t  {b} \n" for s, b in pairs)
-    lm = lm if lm is not None else hdr + (
-        "  6 \t 1.5 \t 2.5 \t 0.001 \t 0.002 \n  7 \t -1.0 \t 0.5 \t 0.001 \t 0.001 \n"
+    lm = (
+        lm
+        if lm is not None
+        else hdr + ("  6 \t 1.5 \t 2.5 \t 0.001 \t 0.002 \n  7 \t -1.0 \t 0.5 \t 0.001 \t 0.001 \n")
     )
-    odo = odo if odo is not None else hdr + (
-        "10.000 \t 0.1 \t 0.2 \n10.015 \t 0.1 \t -0.2 \n10.030 \t 0.0 \t 0.0 \n"
+    odo = (
+        odo
+        if odo is not None
+        else hdr + ("10.000 \t 0.1 \t 0.2 \n10.015 \t 0.1 \t -0.2 \n10.030 \t 0.0 \t 0.0 \n")
     )
-    meas = meas if meas is not None else hdr + (
-        "10.010 \t 72 \t 2.0 \t 0.1 \n10.010 \t 14 \t 1.0 \t -0.3 \n10.020 \t 27 \t 3.5 \t -1.2 \n"
+    meas = (
+        meas
+        if meas is not None
+        else hdr
+        + (
+            "10.010 \t 72 \t 2.0 \t 0.1 \n10.010 \t 14 \t 1.0 \t -0.3 \n"
+            "10.020 \t 27 \t 3.5 \t -1.2 \n"
+        )
     )
-    files = [("Barcodes.dat", bar), ("Landmark_Groundtruth.dat", lm),
-             (f"Robot{robot}_Odometry.dat", odo), (f"Robot{robot}_Measurement.dat", meas)]
+    files = [
+        ("Barcodes.dat", bar),
+        ("Landmark_Groundtruth.dat", lm),
+        (f"Robot{robot}_Odometry.dat", odo),
+        (f"Robot{robot}_Measurement.dat", meas),
+    ]
     for name, text in files:
         if text is not False:
             (d / name).write_text(text) if isinstance(text, str) else (d / name).write_bytes(text)
@@ -147,8 +161,9 @@ def _write_mrclam(d, *, bar=None, lm=None, odo=None, meas=None, gt=None, robot=1
 
 
 def test_mrclam_synthetic_with_groundtruth(tmp_path):
-    d = _write_mrclam(tmp_path / "ds", robot=3,
-                      gt="# t x y th\n10.0 0.0 0.0 0.0 \n10.5 1.0 0.5 3.0 \n")
+    d = _write_mrclam(
+        tmp_path / "ds", robot=3, gt="# t x y th\n10.0 0.0 0.0 0.0 \n10.5 1.0 0.5 3.0 \n"
+    )
     m = io.read_mrclam(d, robot=3)
     assert m.robot == 3
     np.testing.assert_array_equal(m.measurement, [[2.0, 0.1], [3.5, -1.2]])
@@ -172,8 +187,10 @@ def test_mrclam_unknown_barcode_is_reported(tmp_path):
     assert m.robot_sighting.shape == (0, 2)
 
 
-@pytest.mark.parametrize("missing", ["Barcodes.dat", "Landmark_Groundtruth.dat",
-                                     "Robot1_Odometry.dat", "Robot1_Measurement.dat"])
+@pytest.mark.parametrize(
+    "missing",
+    ["Barcodes.dat", "Landmark_Groundtruth.dat", "Robot1_Odometry.dat", "Robot1_Measurement.dat"],
+)
 def test_mrclam_missing_file_is_named(tmp_path, missing):
     d = _write_mrclam(tmp_path / "ds")
     (d / missing).unlink()
@@ -215,8 +232,12 @@ MRCLAM_BAD = [
 @pytest.mark.parametrize("key,content,line,frag", MRCLAM_BAD)
 def test_mrclam_bad_input(tmp_path, key, content, line, frag):
     d = _write_mrclam(tmp_path / "ds", **{key: content})
-    name = {"odo": "Robot1_Odometry.dat", "meas": "Robot1_Measurement.dat", "bar": "Barcodes.dat",
-            "lm": "Landmark_Groundtruth.dat"}[key]
+    name = {
+        "odo": "Robot1_Odometry.dat",
+        "meas": "Robot1_Measurement.dat",
+        "bar": "Barcodes.dat",
+        "lm": "Landmark_Groundtruth.dat",
+    }[key]
     _expect_error(lambda: io.read_mrclam(d), d / name, line, match=frag)
 
 
@@ -354,27 +375,31 @@ def _flaser(n, ranges, pose=(1.0, 2.0, 0.5), odom=(1.1, 2.1, 0.6), ts=12.5):
 def _robotlaser(ranges, start=-1.0, fov=2.0, res=0.5, mr=8.0, rem=(0.5, 0.25)):
     r = " ".join(f"{x:g}" for x in ranges)
     m = " ".join(f"{x:g}" for x in rem)
-    return (f"ROBOTLASER1 0 {start} {fov} {res} {mr} 0.01 0 {len(ranges)} {r} {len(rem)} {m} "
-            f"0.3 0.4 0.1 0.2 0.3 0.05 0.5 0.1 0.2 0.3 0.4 33.25 host 33.3")
+    return (
+        f"ROBOTLASER1 0 {start} {fov} {res} {mr} 0.01 0 {len(ranges)} {r} {len(rem)} {m} "
+        f"0.3 0.4 0.1 0.2 0.3 0.05 0.5 0.1 0.2 0.3 0.4 33.25 host 33.3"
+    )
 
 
-SYNTH = "\n".join([
-    "# CARMEN Logfile",
-    "# message formats defined: PARAM SYNC ODOM FLASER RLASER TRUEPOS",
-    "PARAM robot_front_laser_max 7.5 nohost 0",
-    "PARAM laser_rear_laser_resolution 45 0.0 nohost 0",
-    "ODOM 0.5 -0.25 3.5 0.3 -0.1 0.0 10.0 myhost 10.001",
-    "NEFF 12.5",
-    _flaser(3, [1.0, 7.5, 2.25]),
-    "TRUEPOS 1 2 3 4 5 6 7 host 8",
-    "SYNC hello",
-    "RLASER 3 " + "4 5 6 " + "0 0 -3.5 0 0 0 13.0 myhost 13.0",
-    "",
-    _robotlaser([1.0, 2.0, 8.0, 3.0, 4.0]),
-    "ODOM 0.6 -0.20 0.1 0.3 0.1 0.2 14.0 myhost 14.001",
-    _flaser(3, [0.5, 0.5, 9.0], pose=(0, 0, -4.0), ts=15.0),
-    "",
-])
+SYNTH = "\n".join(
+    [
+        "# CARMEN Logfile",
+        "# message formats defined: PARAM SYNC ODOM FLASER RLASER TRUEPOS",
+        "PARAM robot_front_laser_max 7.5 nohost 0",
+        "PARAM laser_rear_laser_resolution 45 0.0 nohost 0",
+        "ODOM 0.5 -0.25 3.5 0.3 -0.1 0.0 10.0 myhost 10.001",
+        "NEFF 12.5",
+        _flaser(3, [1.0, 7.5, 2.25]),
+        "TRUEPOS 1 2 3 4 5 6 7 host 8",
+        "SYNC hello",
+        "RLASER 3 " + "4 5 6 " + "0 0 -3.5 0 0 0 13.0 myhost 13.0",
+        "",
+        _robotlaser([1.0, 2.0, 8.0, 3.0, 4.0]),
+        "ODOM 0.6 -0.20 0.1 0.3 0.1 0.2 14.0 myhost 14.001",
+        _flaser(3, [0.5, 0.5, 9.0], pose=(0, 0, -4.0), ts=15.0),
+        "",
+    ]
+)
 
 
 def test_carmen_synthetic_all_messages(tmp_path):
@@ -455,8 +480,11 @@ CARMEN_BAD = [
     ("ODOM 0 0 0 0 0 0 1 host 1\nPARAM onlyname\n", 2, "PARAM"),
     ("ODOM 0 0 0 0 0 0 1 host 1\nflaser 3 1 2 3\n", 2, "message type"),  # garbled type: not skipped
     ("PARAM laser_front_laser_fov wide x 0\n" + _flaser(3, [1, 2, 3]) + "\n", 1, "'wide'"),
-    ("PARAM laser_front_laser_resolution 200 x 0\n" + _flaser(3, [1, 2, 3]) + "\n", 1,
-     "resolution"),
+    (
+        "PARAM laser_front_laser_resolution 200 x 0\n" + _flaser(3, [1, 2, 3]) + "\n",
+        1,
+        "resolution",
+    ),
     (_robotlaser([1, 2, 3])[:-12] + "\n", 1, "ROBOTLASER1"),
     (_robotlaser([1, 2, 3], res=-0.1) + "\n", 1, "resolution"),
     (_robotlaser([1, 2, 3], mr=0.0) + "\n", 1, "max_range"),
@@ -520,14 +548,34 @@ def test_relations_generated(tmp_path):
     assert r.pose.shape == (2, 3)
 
 
-@pytest.mark.parametrize("text,line,frag", [
-    ("1 2 0.1 0.2 0 0 0 0.3\n1 2 0.1 0.2 0 0 0\n", 2, "expected 8 fields"),
-    ("1 2 0.1 0.2 0 0 0 yaw\n", 1, "'yaw'"),
-    ("1 2 0.1 nan 0 0 0 0.1\n", 1, "'nan'"),
-    ("1 2 0.1 0.2 0 0.2 0 0.1\n", 1, "roll/pitch"),
-    ("", None, "empty"),
-    ("# nothing\n", None, "no data rows"),
-])
+def test_readers_wrap_half_open_at_minus_pi(tmp_path):
+    # An angle one ulp below -pi: ((a + pi) mod 2pi) - pi rounds it to exactly +pi, outside the
+    # documented [-pi, pi). The readers must return about -pi instead (same angle on the circle).
+    below = float(np.nextafter(-np.pi, -np.inf))  # -3.1415926535897936
+    rel = tmp_path / "x.relations"
+    rel.write_text(f"1 2 0.5 0.25 0 0 0 {below!r}\n1 2 0 0 0 0 0 3.1415926535897927\n")
+    r = io.read_relations(rel)
+    assert np.all(r.pose[:, 2] >= -np.pi) and np.all(r.pose[:, 2] < np.pi), r.pose[:, 2]
+    assert r.pose[0, 2] == pytest.approx(-np.pi, abs=1e-15)
+    assert r.pose[1, 2] == 3.1415926535897927  # already inside: returned as written
+    log = tmp_path / "x.log"
+    log.write_text(f"ODOM 0.5 -0.25 {below!r} 0.3 -0.1 0.0 10.0 myhost 10.001\n")
+    odo = io.read_carmen(log).odometry
+    assert -np.pi <= odo.pose[0, 2] < np.pi, odo.pose
+    assert odo.pose[0, 2] == pytest.approx(-np.pi, abs=1e-15)
+
+
+@pytest.mark.parametrize(
+    "text,line,frag",
+    [
+        ("1 2 0.1 0.2 0 0 0 0.3\n1 2 0.1 0.2 0 0 0\n", 2, "expected 8 fields"),
+        ("1 2 0.1 0.2 0 0 0 yaw\n", 1, "'yaw'"),
+        ("1 2 0.1 nan 0 0 0 0.1\n", 1, "'nan'"),
+        ("1 2 0.1 0.2 0 0.2 0 0.1\n", 1, "roll/pitch"),
+        ("", None, "empty"),
+        ("# nothing\n", None, "no data rows"),
+    ],
+)
 def test_relations_bad_input(tmp_path, text, line, frag):
     path = tmp_path / "x.relations"
     path.write_text(text)
@@ -544,9 +592,22 @@ def test_relations_bad_bytes(tmp_path):
 # TUM
 # ------------------------------------------------------------------------------------------------
 
-EDGE_THETAS = [0.0, 1e-9, -1e-9, np.pi / 2, -np.pi / 2, np.pi - 1e-12, -np.pi + 1e-12, np.pi,
-               -np.pi,
-               3 * np.pi / 4, 7.0, -7.0, np.nextafter(np.pi, 0), 2 * np.pi]
+EDGE_THETAS = [
+    0.0,
+    1e-9,
+    -1e-9,
+    np.pi / 2,
+    -np.pi / 2,
+    np.pi - 1e-12,
+    -np.pi + 1e-12,
+    np.pi,
+    -np.pi,
+    3 * np.pi / 4,
+    7.0,
+    -7.0,
+    np.nextafter(np.pi, 0),
+    2 * np.pi,
+]
 
 
 def _angdiff(a, b):
@@ -611,14 +672,17 @@ def test_tum_read_3d_yaw_against_scipy(tmp_path):
     np.testing.assert_array_equal(tr.pose[:, :2], xyz[:, :2])
 
 
-@pytest.mark.parametrize("text,line,frag", [
-    ("0 1 2 0 0 0 0 1\n1 1 2 0 0 0 0\n", 2, "expected 8 fields"),
-    ("0 1 2 0 0 0 0 1\n1 1 two 0 0 0 0 1\n", 2, "'two'"),
-    ("0 1 2 0 0 0 0 1\n1 1 2 0 0 0 nan 1\n", 2, "'nan'"),
-    ("0 1 2 0 0 0 0 1\n1 1 2 0 0 0 0 1.1\n", 2, "quaternion norm"),
-    ("1 1 2 0 0 0 0 1\n0.5 1 2 0 0 0 0 1\n", 2, "earlier than"),
-    ("", None, "empty"),
-])
+@pytest.mark.parametrize(
+    "text,line,frag",
+    [
+        ("0 1 2 0 0 0 0 1\n1 1 2 0 0 0 0\n", 2, "expected 8 fields"),
+        ("0 1 2 0 0 0 0 1\n1 1 two 0 0 0 0 1\n", 2, "'two'"),
+        ("0 1 2 0 0 0 0 1\n1 1 2 0 0 0 nan 1\n", 2, "'nan'"),
+        ("0 1 2 0 0 0 0 1\n1 1 2 0 0 0 0 1.1\n", 2, "quaternion norm"),
+        ("1 1 2 0 0 0 0 1\n0.5 1 2 0 0 0 0 1\n", 2, "earlier than"),
+        ("", None, "empty"),
+    ],
+)
 def test_tum_bad_input(tmp_path, text, line, frag):
     path = tmp_path / "t.tum"
     path.write_text(text)
@@ -643,9 +707,12 @@ def test_tum_writer_rejects_bad_arguments(tmp_path):
 # Bailey maps
 # ------------------------------------------------------------------------------------------------
 
-BAILEY = {"example_loop1.mat": (22, 33), "example_loop2.mat": (25, 30),
-          "example_loop902.mat": (117, 24),
-          "example_webmap.mat": (35, 17)}
+BAILEY = {
+    "example_loop1.mat": (22, 33),
+    "example_loop2.mat": (25, 30),
+    "example_loop902.mat": (117, 24),
+    "example_webmap.mat": (35, 17),
+}
 
 
 @pytest.mark.parametrize("name", sorted(BAILEY))
@@ -666,21 +733,28 @@ def test_bailey_webmap_values(datasets):
     np.testing.assert_array_equal(m.waypoints[-1], [-17.5685, -51.5576])
 
 
-@pytest.mark.parametrize("text,line,frag", [
-    ("#type columns rows\nlm 2 2\n1 2\n3 4\n\nwp 2 1\n5 6\n", "ok", None),
-    ("lm 2 3\n1 2\n3 4\n\nwp 2 1\n5 6\n", 4, "declares 3 rows but has only 2"),  # truncated block
-    ("lm 2 1\n1 2\n3 4\nwp 2 1\n5 6\n", 3, "block header"),  # more rows than declared
-    ("lm 2 1\n1\nwp 2 1\n5 6\n", 2, "expected 2 numbers"),  # truncated row
-    ("lm 2 1\n1 abc\nwp 2 1\n5 6\n", 2, "'abc'"),
-    ("lm 2 1\n1 inf\nwp 2 1\n5 6\n", 2, "'inf'"),
-    ("lm 3 1\n1 2 3\nwp 2 1\n5 6\n", 1, "2 columns"),
-    ("lm 2 x\n", 1, "integer"),
-    ("lm 2 1\n1 2\nxx 2 1\n5 6\n", 3, "block header"),  # unknown block type
-    ("lm 2 1\n1 2\nlm 2 1\n5 6\n", 3, "second 'lm'"),
-    ("lm 2 1\n1 2\n", None, "missing the 'wp' block"),
-    ("lm 2 -1\nwp 2 0\n", 1, "non-negative"),
-    ("", None, "empty"),
-])
+@pytest.mark.parametrize(
+    "text,line,frag",
+    [
+        ("#type columns rows\nlm 2 2\n1 2\n3 4\n\nwp 2 1\n5 6\n", "ok", None),
+        (
+            "lm 2 3\n1 2\n3 4\n\nwp 2 1\n5 6\n",
+            4,
+            "declares 3 rows but has only 2",
+        ),  # truncated block
+        ("lm 2 1\n1 2\n3 4\nwp 2 1\n5 6\n", 3, "block header"),  # more rows than declared
+        ("lm 2 1\n1\nwp 2 1\n5 6\n", 2, "expected 2 numbers"),  # truncated row
+        ("lm 2 1\n1 abc\nwp 2 1\n5 6\n", 2, "'abc'"),
+        ("lm 2 1\n1 inf\nwp 2 1\n5 6\n", 2, "'inf'"),
+        ("lm 3 1\n1 2 3\nwp 2 1\n5 6\n", 1, "2 columns"),
+        ("lm 2 x\n", 1, "integer"),
+        ("lm 2 1\n1 2\nxx 2 1\n5 6\n", 3, "block header"),  # unknown block type
+        ("lm 2 1\n1 2\nlm 2 1\n5 6\n", 3, "second 'lm'"),
+        ("lm 2 1\n1 2\n", None, "missing the 'wp' block"),
+        ("lm 2 -1\nwp 2 0\n", 1, "non-negative"),
+        ("", None, "empty"),
+    ],
+)
 def test_bailey_bad_input(tmp_path, text, line, frag):
     path = tmp_path / "m.mat"
     path.write_text(text)

@@ -14,13 +14,36 @@ from jaxslam import io
 
 # JAXSLAM_FUZZ_EXAMPLES=N runs N random (not derandomized) examples per reader for a longer hunt.
 _N = int(os.environ.get("JAXSLAM_FUZZ_EXAMPLES", "0"))
-SETTINGS = settings(max_examples=_N or 60, deadline=None, derandomize=not _N,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                           HealthCheck.too_slow])
+SETTINGS = settings(
+    max_examples=_N or 60,
+    deadline=None,
+    derandomize=not _N,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 
-GARBAGE = [b"nan", b"inf", b"-inf", b"1e999", b"-1", b"0", b"x", b"#", b"\xff", b"\xc3\x28",
-           b"\x00",
-           b"1_0", b"\xd9\xa1", b"FLASER", b"ODOM", b"lm", b"wp", b"  ", b"\t", b"\r", b"\n"]
+GARBAGE = [
+    b"nan",
+    b"inf",
+    b"-inf",
+    b"1e999",
+    b"-1",
+    b"0",
+    b"x",
+    b"#",
+    b"\xff",
+    b"\xc3\x28",
+    b"\x00",
+    b"1_0",
+    b"\xd9\xa1",
+    b"FLASER",
+    b"ODOM",
+    b"lm",
+    b"wp",
+    b"  ",
+    b"\t",
+    b"\r",
+    b"\n",
+]
 
 
 def _data_root() -> pathlib.Path:
@@ -39,8 +62,21 @@ def mutated(draw, lines: tuple[bytes, ...]):
             break
         i = draw(st.integers(0, len(lines) - 1))
         toks = lines[i].split()
-        op = draw(st.sampled_from(["truncate", "del_tok", "dup_tok", "swap_tok", "garbage",
-                                   "replace_tok", "del_line", "dup_line", "swap_lines"]))
+        op = draw(
+            st.sampled_from(
+                [
+                    "truncate",
+                    "del_tok",
+                    "dup_tok",
+                    "swap_tok",
+                    "garbage",
+                    "replace_tok",
+                    "del_line",
+                    "dup_line",
+                    "swap_lines",
+                ]
+            )
+        )
         if op == "truncate":
             lines[i] = lines[i][: draw(st.integers(0, max(len(lines[i]) - 1, 0)))]
         elif op == "del_tok" and toks:
@@ -89,8 +125,15 @@ def _head(path: pathlib.Path, n: int = 40) -> tuple[bytes, ...]:
 @functools.cache
 def _mrclam_files():
     d = _data_root() / "landmark" / "MRCLAM_Dataset1"
-    return {name: _head(d / name) for name in ("Barcodes.dat", "Landmark_Groundtruth.dat",
-                                               "Robot1_Odometry.dat", "Robot1_Measurement.dat")}
+    return {
+        name: _head(d / name)
+        for name in (
+            "Barcodes.dat",
+            "Landmark_Groundtruth.dat",
+            "Robot1_Odometry.dat",
+            "Robot1_Measurement.dat",
+        )
+    }
 
 
 @pytest.mark.filterwarnings("ignore:.*barcodes not in Barcodes.dat:UserWarning")
@@ -116,8 +159,9 @@ def test_fuzz_mrclam(tmp_path_factory, data):
     assert np.all((m.measurement_subject >= 6) & (m.measurement_subject <= 20))
     assert np.all((m.robot_sighting_subject >= 1) & (m.robot_sighting_subject <= 5))
     assert np.all(m.measurement[:, 0] >= 0) and np.all(np.diff(m.odometry_time) >= 0)
-    _finite(m.measurement, m.measurement_time, m.odometry, m.odometry_time, m.landmark,
-            m.robot_sighting)
+    _finite(
+        m.measurement, m.measurement_time, m.odometry, m.odometry_time, m.landmark, m.robot_sighting
+    )
 
 
 # --- CARMEN -------------------------------------------------------------------------------------
@@ -129,15 +173,20 @@ def _carmen_lines():
     one generated ROBOTLASER1 and one RLASER line (no real log has them)."""
     out = []
     # FLASER lines only from the two 180-beam logs (mixed beam counts are an error by design)
-    for name, n_flaser in (("csail-corrected.log.gz", 0), ("intel-corrected.log.gz", 2),
-                           ("intel-mrpt-raw.log.gz", 2)):
+    for name, n_flaser in (
+        ("csail-corrected.log.gz", 0),
+        ("intel-corrected.log.gz", 2),
+        ("intel-mrpt-raw.log.gz", 2),
+    ):
         lines = gzip.decompress((_data_root() / "laser" / name).read_bytes()).split(b"\n")
         out += [ln for ln in lines[:400] if ln.startswith((b"#", b"PARAM"))][:5]
         out += [ln for ln in lines if ln.startswith(b"ODOM")][:2]
         out += [ln for ln in lines if ln.startswith(b"FLASER")][:n_flaser]
         out += [ln for ln in lines if ln.startswith(b"NEFF")][:1]
-    out.append(b"ROBOTLASER1 0 -1.5708 3.1416 0.7854 8.0 0.01 0 5 1 2 8 3 4 2 0.5 0.25 "
-               b"0.3 0.4 0.1 0.2 0.3 0.05 0.5 0.1 0.2 0.3 0.4 33.25 host 33.3")
+    out.append(
+        b"ROBOTLASER1 0 -1.5708 3.1416 0.7854 8.0 0.01 0 5 1 2 8 3 4 2 0.5 0.25 "
+        b"0.3 0.4 0.1 0.2 0.3 0.05 0.5 0.1 0.2 0.3 0.4 33.25 host 33.3"
+    )
     out.append(b"RLASER 3 4 5 6 0 0 -3.5 0 0 0 13.0 myhost 13.0")
     return tuple(out)
 
@@ -162,7 +211,7 @@ def test_fuzz_carmen(tmp_path_factory, data, compress, corrupt_gz):
         if corrupt_gz >= 0:  # flip a byte of the compressed stream (or cut it there)
             k = corrupt_gz % len(content)
             if k % 2:
-                content = content[:k] + bytes([content[k] ^ 0x5A]) + content[k + 1:]
+                content = content[:k] + bytes([content[k] ^ 0x5A]) + content[k + 1 :]
             else:
                 content = content[:k]
     path.write_bytes(content)
@@ -202,8 +251,10 @@ def test_fuzz_gfs_matches(tmp_path_factory, data):
 def _generated_relations() -> tuple[bytes, ...]:
     rng = np.random.default_rng(3)
     t = 1075818478.0 + np.cumsum(rng.uniform(0.1, 1.0, 40))
-    rows = [f"{t[i]:.6f} {t[i] + 0.7:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {a:.6f}"
-            for i, (x, y, a) in enumerate(rng.normal(0, 1, (40, 3)))]
+    rows = [
+        f"{t[i]:.6f} {t[i] + 0.7:.6f} {x:.6f} {y:.6f} 0.000000 0.000000 0.000000 {a:.6f}"
+        for i, (x, y, a) in enumerate(rng.normal(0, 1, (40, 3)))
+    ]
     return tuple(r.encode() for r in rows)
 
 

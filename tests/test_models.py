@@ -243,9 +243,9 @@ def test_inverse_range_bearing_inverts_range_bearing(px, py, th, r, b):
     p = _inv_jit(x, z)
     z2 = _rb_jit(x, p)
     np.testing.assert_allclose(z2[0], r, rtol=1e-9, atol=1e-12)
-    # geometry.wrap_angle's ((b + π) mod 2π) - π can round to exactly +π for b within an ulp of π
-    # (hypothesis found b = 3.1415926535897927 at θ = 1), so the closed bound is what holds.
-    assert -PI <= float(z2[1]) <= PI
+    # Half-open: geometry.wrap_angle guards the +π that ((b + π) mod 2π) - π can round to
+    # (hypothesis found b = 3.1415926535897927 at θ = 1; see tests/test_geometry.py).
+    assert -PI <= float(z2[1]) < PI
     # Bearings near ±π may come back on the other side of the cut: compare wrapped.
     assert abs(float(geometry.angle_diff(z2[1], b))) < 1e-9 / min(r, 1.0)
     np.testing.assert_allclose(_inv_jit(x, z2), p, rtol=1e-9, atol=1e-9)
@@ -464,8 +464,14 @@ def test_contract_vmap_equals_loop(entry, getkey):
     assert tree_allclose(out, loop, rtol=1e-12, atol=1e-12)
 
 
-_MATRIX_ENTRIES = {"cov_to_info", "info_to_cov", "sqrt_info_from_cov", "sqrt_info_from_info",
-                   "cov_from_sqrt_info", "validate_cov"}
+_MATRIX_ENTRIES = {
+    "cov_to_info",
+    "info_to_cov",
+    "sqrt_info_from_cov",
+    "sqrt_info_from_info",
+    "cov_from_sqrt_info",
+    "validate_cov",
+}
 
 
 @pytest.mark.parametrize(
@@ -737,6 +743,7 @@ def test_float32(getkey):
         models.cov_to_info(np.array([[1.0, 2.0], [2.0, 1.0]], dtype=np.float32))
     with pytest.raises(ValueError, match="^info is not symmetric"):
         models.info_to_cov(np.array([[1.0, 1e-2], [0.0, 1.0]], dtype=np.float32))
+
     # Models in float32: dtype kept, values close to float64, finite at ω = 0 and at zero range.
     @jax.jit
     def vel(x, u, w):

@@ -17,7 +17,7 @@ import pytest
 
 from jaxslam import models, sim
 
-# ---------------------------------------------------------------- shared small scenario, jitted once
+# ------------------------------------------------------------- shared small scenario, jitted once
 SMALL = dataclasses.replace(sim.default_landmark_config(), num_steps=40)
 
 
@@ -94,7 +94,11 @@ def test_waypoints_visited_in_order_and_non_loop_stops():
     wps = jnp.array([[5.0, 0.0], [5.0, 5.0], [0.0, 5.0]])
     kw = dict(speed=1.0, dt=0.1, max_turn_rate=2.0, waypoint_radius=0.3, num_steps=250)
     traj = sim.follow_waypoints(jnp.zeros(3), wps, loop=False, **kw)
-    poses, ctrl, idx = np.asarray(traj.poses), np.asarray(traj.controls), np.asarray(traj.waypoint_index)
+    poses, ctrl, idx = (
+        np.asarray(traj.poses),
+        np.asarray(traj.controls),
+        np.asarray(traj.waypoint_index),
+    )
     # ~15.5 m of route at 1 m/s: finished well before 25 s, then standing still at the last waypoint
     fin = np.asarray(traj.finished)
     assert fin[-1] and not fin[0]
@@ -112,14 +116,16 @@ def test_waypoints_visited_in_order_and_non_loop_stops():
     # with loop=True the index wraps back to 0 after the last waypoint
     looped = sim.follow_waypoints(jnp.zeros(3), wps, loop=True, **kw)
     li = np.asarray(looped.waypoint_index)
-    assert np.any(li[np.argmax(li == 2):] == 0)
+    assert np.any(li[np.argmax(li == 2) :] == 0)
     assert not np.any(np.asarray(looped.finished))
 
 
 # ---------------------------------------------------------------- odometry noise statistics
 def test_noisy_increments_statistics():
     inc = jnp.array([[0.3, 0.0, 0.05], [0.2, 0.01, -0.1]])
-    Q = np.array([[4e-4, 1e-4, 0.0], [1e-4, 1e-4, 2e-5], [0.0, 2e-5, 2.5e-5]])  # correlated on purpose
+    Q = np.array(
+        [[4e-4, 1e-4, 0.0], [1e-4, 1e-4, 2e-5], [0.0, 2e-5, 2.5e-5]]
+    )  # correlated on purpose
     keys = jr.split(jr.key(1), 5000)
     noisy = jax.jit(jax.vmap(lambda k: sim.noisy_increments(inc, jnp.asarray(Q), key=k)))(keys)
     err = np.asarray(noisy - inc[None]).reshape(-1, 3)  # 10 000 samples
@@ -178,7 +184,9 @@ def test_masks_order_and_padding(batch):
             np.testing.assert_array_equal(valid, np.arange(c.max_obs) < n)
             expect = [i for i in np.argsort(np.where(vis, r, np.inf), kind="stable")[:n]]
             np.testing.assert_array_equal(tid[:n], expect)
-            assert np.all(r[tid[:n]] <= float(c.max_range)) and np.all(np.abs(bear[tid[:n]]) <= np.pi / 2)
+            assert np.all(r[tid[:n]] <= float(c.max_range)) and np.all(
+                np.abs(bear[tid[:n]]) <= np.pi / 2
+            )
             # padded slots: invalid, ids -1, z zero
             assert np.all(tid[n:] == -1) and np.all(np.asarray(runs.ids[b, t, n:]) == -1)
             assert np.all(np.asarray(runs.z[b, t, n:]) == 0.0)
@@ -192,7 +200,9 @@ def test_max_obs_keeps_the_nearest():
     lms = sim.grid_landmarks((5, 5), 1.0, (-2.0, -2.0))
     x = jnp.array([0.1, 0.05, 0.0])
     obs = jax.jit(
-        lambda x: sim.observe_landmarks(x, lms, key=jr.key(0), R=jnp.eye(2) * 1e-4, max_range=10.0, fov=2 * np.pi, max_obs=3)
+        lambda x: sim.observe_landmarks(
+            x, lms, key=jr.key(0), R=jnp.eye(2) * 1e-4, max_range=10.0, fov=2 * np.pi, max_obs=3
+        )
     )(x)
     assert int(obs.num_visible) == 25 and np.all(np.asarray(obs.valid))
     r = np.hypot(*(np.asarray(lms) - np.asarray(x[:2])).T)
@@ -206,7 +216,14 @@ def test_outliers():
     f = jax.jit(
         jax.vmap(
             lambda k, p: sim.observe_landmarks(
-                x, lms, key=k, R=jnp.eye(2) * 1e-6, max_range=4.0, fov=np.pi / 2, max_obs=16, outlier_prob=p
+                x,
+                lms,
+                key=k,
+                R=jnp.eye(2) * 1e-6,
+                max_range=4.0,
+                fov=np.pi / 2,
+                max_obs=16,
+                outlier_prob=p,
             ),
             in_axes=(0, None),
         )
@@ -237,8 +254,20 @@ def test_determinism_vmap_and_hidden_ids(batch):
     # equals the vmapped run (same key, same truth), the ids are all -1 and the truth is kept
     hidden = dataclasses.replace(SMALL, known_ids=False)
     again = jax.jit(lambda k: sim.simulate(hidden, key=k))(keys[1])
-    for name in ("odometry", "controls", "motion_noise", "z", "true_ids", "valid", "outlier", "poses", "num_visible"):
-        np.testing.assert_array_equal(np.asarray(getattr(again, name)), np.asarray(getattr(runs, name)[1]))
+    for name in (
+        "odometry",
+        "controls",
+        "motion_noise",
+        "z",
+        "true_ids",
+        "valid",
+        "outlier",
+        "poses",
+        "num_visible",
+    ):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(again, name)), np.asarray(getattr(runs, name)[1])
+        )
     assert np.all(np.asarray(again.ids) == -1)
     assert np.any(np.asarray(again.true_ids) >= 0)
     assert np.any(np.asarray(runs.ids[1]) >= 0)
@@ -248,7 +277,9 @@ def test_determinism_vmap_and_hidden_ids(batch):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # different keys: different noise, and (the drive is noisy) different true paths
     for name in ("odometry", "motion_noise", "z", "poses"):
-        assert not np.allclose(np.asarray(getattr(runs, name)[0]), np.asarray(getattr(runs, name)[1])), name
+        assert not np.allclose(
+            np.asarray(getattr(runs, name)[0]), np.asarray(getattr(runs, name)[1])
+        ), name
     # the odometry errors are within 6 sigma of the configured Q (the statistics test is below)
     err = np.asarray(runs.odometry - runs.increments).reshape(-1, 3)
     assert np.all(np.abs(err) < 6 * np.sqrt(np.diag(np.asarray(SMALL.odometry_cov))))
@@ -263,10 +294,17 @@ def test_float32_runs():
         assert bool(jnp.all(jnp.isfinite(run.z))) and bool(jnp.all(jnp.isfinite(run.poses)))
         run = jax.tree_util.tree_map(np.asarray, run)
     # the float32 path obeys the velocity model (arc formula, evaluated here in float64 numpy)
-    x, u, w = run.poses[:-1].astype(float), run.controls.astype(float), run.motion_noise.astype(float)
+    x, u, w = (
+        run.poses[:-1].astype(float),
+        run.controls.astype(float),
+        run.motion_noise.astype(float),
+    )
     d, phi = u[:, 0] * u[:, 2] + w[:, 0], u[:, 1] * u[:, 2] + w[:, 1]
     chord = d * np.sinc(phi / 2 / np.pi)  # np.sinc(x) = sin(pi x) / (pi x)
-    nxt = np.stack([x[:, 0] + chord * np.cos(x[:, 2] + phi / 2), x[:, 1] + chord * np.sin(x[:, 2] + phi / 2)], -1)
+    nxt = np.stack(
+        [x[:, 0] + chord * np.cos(x[:, 2] + phi / 2), x[:, 1] + chord * np.sin(x[:, 2] + phi / 2)],
+        -1,
+    )
     np.testing.assert_allclose(run.poses[1:, :2], nxt, atol=1e-4)
     np.testing.assert_allclose(wrap(run.poses[1:, 2] - x[:, 2] - phi), 0.0, atol=1e-4)
     assert run.valid.sum() > 0 and np.all(run.z[run.valid][:, 0] < 6.0 + 5 * 0.1)
@@ -275,7 +313,12 @@ def test_float32_runs():
 # ---------------------------------------------------------------- worlds
 def test_random_landmarks_box_and_separation():
     lo, hi = jnp.array([-5.0, 0.0]), jnp.array([5.0, 20.0])
-    f = jax.jit(jax.vmap(lambda k, lo, hi: sim.random_landmarks(30, lo, hi, key=k, min_separation=1.5), (0, None, None)))
+    f = jax.jit(
+        jax.vmap(
+            lambda k, lo, hi: sim.random_landmarks(30, lo, hi, key=k, min_separation=1.5),
+            (0, None, None),
+        )
+    )
     keys = jr.split(jr.key(5), 4)
     pts = np.asarray(f(keys, lo, hi))
     assert pts.shape == (4, 30, 2)
@@ -302,8 +345,8 @@ def test_world_from_bailey(datasets):
     w = sim.world_from_bailey(datasets / "landmark/bailey_sim_maps/example_webmap.mat")
     assert w.landmarks.shape == (35, 2) and w.waypoints.shape == (17, 2)
     np.testing.assert_allclose(w.landmarks[0], [2.9922, -25.7009])
-    np.testing.assert_allclose(w.landmarks[-1], np.loadtxt(
-        datasets / "landmark/bailey_sim_maps/example_webmap.mat", skiprows=2, max_rows=35)[-1])  # fmt: skip
+    webmap = datasets / "landmark/bailey_sim_maps/example_webmap.mat"
+    np.testing.assert_allclose(w.landmarks[-1], np.loadtxt(webmap, skiprows=2, max_rows=35)[-1])
     # it plugs into a scenario config (shapes are checked there)
     cfg = dataclasses.replace(SMALL, landmarks=w.landmarks, waypoints=w.waypoints, max_range=30.0)
     assert cfg.landmarks.shape == (35, 2)
@@ -327,7 +370,9 @@ def test_to_load2d(batch):
     d = lms[arr.landmark] - poses[arr.pose, :2]
     r = np.hypot(d[:, 0], d[:, 1])
     b = wrap(np.arctan2(d[:, 1], d[:, 0]) - poses[arr.pose, 2])
-    assert np.all(np.abs(arr.z[:, 0] - r) < 6 * 0.1) and np.all(np.abs(wrap(arr.z[:, 1] - b)) < 6 * 0.02)
+    assert np.all(np.abs(arr.z[:, 0] - r) < 6 * 0.1) and np.all(
+        np.abs(wrap(arr.z[:, 1] - b)) < 6 * 0.02
+    )
     with pytest.raises((ValueError, TypeError), match="diagonal"):
         sim.to_load2d(dataclasses.replace(one, R=jnp.array([[0.01, 0.001], [0.001, 0.01]])))
 
@@ -343,12 +388,14 @@ def test_bad_input_names_the_argument():
     with pytest.raises((ValueError, TypeError), match="max_obs"):
         dataclasses.replace(c, max_obs=0)
     with pytest.raises((ValueError, TypeError), match="fov"):
-        sim.observe_landmarks(jnp.zeros(3), c.landmarks, key=jr.key(0), R=c.R, max_range=5.0, fov=7.0, max_obs=2)
+        sim.observe_landmarks(
+            jnp.zeros(3), c.landmarks, key=jr.key(0), R=c.R, max_range=5.0, fov=7.0, max_obs=2
+        )
     with pytest.raises((ValueError, TypeError), match="cov must be positive definite"):
         sim.noisy_increments(jnp.zeros((2, 3)), -jnp.eye(3), key=jr.key(0))
 
 
-# ---------------------------------------------------------------- consistency with the motion models
+# ------------------------------------------------------------- consistency with the motion models
 @jax.jit
 def _noisy_drives(keys):
     """Noisy drives of the small scenario with noisy increments, and the dead-reckoning NEES."""
@@ -397,7 +444,9 @@ def test_motion_noise_statistics(drives):
     var = np.stack([a[0] * dist + a[1] * ang + f, a[2] * dist + a[3] * ang + f], -1)
     _cov_within(w / np.sqrt(var), np.eye(2))
     # the drive really is closed loop: every run still reaches the first corner (8, 0)
-    near = np.min(np.linalg.norm(np.asarray(traj.poses)[:, :, :2] - np.array([8.0, 0.0]), axis=-1), axis=1)
+    near = np.min(
+        np.linalg.norm(np.asarray(traj.poses)[:, :, :2] - np.array([8.0, 0.0]), axis=-1), axis=1
+    )
     assert np.all(near < float(SMALL.waypoint_radius))
 
 

@@ -33,7 +33,11 @@ def test_single_wall_closed_form(theta):
     d, max_range = 3.0, 10.0
     wall = jnp.array([[[d, -50.0], [d, 50.0]]])
     n, fov = 37, 1.5 * np.pi
-    r = np.asarray(sim.raycast_segments(jnp.array([0.0, 0.0, theta]), wall, n_beams=n, fov=fov, max_range=max_range))
+    r = np.asarray(
+        sim.raycast_segments(
+            jnp.array([0.0, 0.0, theta]), wall, n_beams=n, fov=fov, max_range=max_range
+        )
+    )
     phi = theta + (-fov / 2 + np.arange(n) * fov / (n - 1))
     c = np.cos(phi)
     expect = np.where(c > 1e-12, d / np.where(c > 1e-12, c, 1.0), np.inf)
@@ -46,9 +50,13 @@ def test_ray_misses_short_wall_and_hits_nearest():
     # two walls ahead at x = 2 (short, y in [1, 2]) and x = 5 (long): the ray along +x passes the
     # short one and stops at the long one; one tilted to y = 1.5 at x = 2 stops at the short one
     walls = jnp.array([[[2.0, 1.0], [2.0, 2.0]], [[5.0, -10.0], [5.0, 10.0]]])
-    assert float(sim.ray_segment_distance(jnp.zeros(2), 0.0, walls, 20.0)) == pytest.approx(5.0, abs=1e-12)
+    assert float(sim.ray_segment_distance(jnp.zeros(2), 0.0, walls, 20.0)) == pytest.approx(
+        5.0, abs=1e-12
+    )
     a = np.arctan2(1.5, 2.0)
-    assert float(sim.ray_segment_distance(jnp.zeros(2), a, walls, 20.0)) == pytest.approx(2.5, abs=1e-12)
+    assert float(sim.ray_segment_distance(jnp.zeros(2), a, walls, 20.0)) == pytest.approx(
+        2.5, abs=1e-12
+    )
     # pointing away: nothing behind the sensor is hit
     assert float(sim.ray_segment_distance(jnp.zeros(2), np.pi, walls, 20.0)) == 20.0
 
@@ -56,17 +64,29 @@ def test_ray_misses_short_wall_and_hits_nearest():
 def test_square_room_from_centre():
     half = 2.0
     walls = square_room(half)
-    r = np.asarray(sim.raycast_segments(jnp.array([0.0, 0.0, 0.0]), walls, n_beams=9, fov=2 * np.pi, max_range=10.0))
+    r = np.asarray(
+        sim.raycast_segments(
+            jnp.array([0.0, 0.0, 0.0]), walls, n_beams=9, fov=2 * np.pi, max_range=10.0
+        )
+    )
     # beams every 45 degrees from -pi: axes at half, diagonals at half * sqrt(2)
     expect = np.array([half, half * np.sqrt(2)] * 4 + [half])
     np.testing.assert_allclose(r, expect, rtol=1e-12)
     # the same from the grid ray-cast: within one cell (walls thicken to whole cells) plus a step
     res = 0.05
-    g = sim.rasterize_walls(walls, resolution=res, origin=jnp.array([-2.51, -2.51]), shape=(101, 101))
+    g = sim.rasterize_walls(
+        walls, resolution=res, origin=jnp.array([-2.51, -2.51]), shape=(101, 101)
+    )
     rg = np.asarray(
         jax.jit(
             lambda p: sim.raycast_grid(
-                p, g, resolution=res, origin=jnp.array([-2.51, -2.51]), n_beams=9, fov=2 * np.pi, max_range=10.0
+                p,
+                g,
+                resolution=res,
+                origin=jnp.array([-2.51, -2.51]),
+                n_beams=9,
+                fov=2 * np.pi,
+                max_range=10.0,
             )
         )(jnp.array([0.0, 0.0, 0.0]))
     )
@@ -74,21 +94,31 @@ def test_square_room_from_centre():
     assert np.all(rg >= expect - np.sqrt(2) * res - 1e-9)  # wall cells reach at most a cell inward
     # and max_range when the grid holds nothing
     empty = jnp.zeros((10, 10), bool)
-    re = sim.raycast_grid(jnp.zeros(3), empty, resolution=0.1, origin=jnp.zeros(2), n_beams=3, fov=1.0, max_range=2.0)
+    re = sim.raycast_grid(
+        jnp.zeros(3), empty, resolution=0.1, origin=jnp.zeros(2), n_beams=3, fov=1.0, max_range=2.0
+    )
     np.testing.assert_array_equal(np.asarray(re), 2.0)
 
 
 def test_raycast_segments_vmap_and_float32():
     walls = square_room(3.0)
     poses = jnp.array([[0.0, 0.0, 0.0], [1.0, -1.0, 0.5], [-2.0, 2.0, -2.0]])
-    f = jax.jit(jax.vmap(lambda p: sim.raycast_segments(p, walls, n_beams=16, fov=np.pi, max_range=9.0)))
+    f = jax.jit(
+        jax.vmap(lambda p: sim.raycast_segments(p, walls, n_beams=16, fov=np.pi, max_range=9.0))
+    )
     batch = np.asarray(f(poses))
     for i in range(3):
-        single = np.asarray(sim.raycast_segments(poses[i], walls, n_beams=16, fov=np.pi, max_range=9.0))
+        single = np.asarray(
+            sim.raycast_segments(poses[i], walls, n_beams=16, fov=np.pi, max_range=9.0)
+        )
         np.testing.assert_allclose(batch[i], single, rtol=1e-12)
     with jax.enable_x64(False):
         r32 = sim.raycast_segments(
-            jnp.asarray(poses[1], jnp.float32), jnp.asarray(walls, jnp.float32), n_beams=16, fov=np.pi, max_range=9.0
+            jnp.asarray(poses[1], jnp.float32),
+            jnp.asarray(walls, jnp.float32),
+            n_beams=16,
+            fov=np.pi,
+            max_range=9.0,
         )
         assert r32.dtype == jnp.float32
         r32 = np.asarray(r32)
@@ -107,7 +137,11 @@ def test_rasterize_axis_aligned_segment():
 def test_rasterize_diagonal_matches_dense_sampling():
     seg = np.array([[0.13, 0.21], [1.87, 1.34]])
     res, origin = 0.1, np.array([0.0, 0.0])
-    g = np.asarray(sim.rasterize_walls(jnp.asarray(seg)[None], resolution=res, origin=jnp.asarray(origin), shape=(20, 20)))
+    g = np.asarray(
+        sim.rasterize_walls(
+            jnp.asarray(seg)[None], resolution=res, origin=jnp.asarray(origin), shape=(20, 20)
+        )
+    )
     # oracle: the cells containing 200 001 points along the segment (a generic segment touches no
     # cell only at a corner, so the two agree exactly)
     t = np.linspace(0.0, 1.0, 200001)[:, None]
@@ -121,7 +155,11 @@ def test_rasterize_diagonal_matches_dense_sampling():
 def test_default_world_rasterises_and_bad_walls():
     walls = sim.default_walls()
     assert walls.shape == (11, 2, 2)
-    g = np.asarray(sim.rasterize_walls(walls, resolution=0.1, origin=jnp.array([-0.05, -0.05]), shape=(82, 102)))
+    g = np.asarray(
+        sim.rasterize_walls(
+            walls, resolution=0.1, origin=jnp.array([-0.05, -0.05]), shape=(82, 102)
+        )
+    )
     # outer walls: the cells centred on x = 0 and y = 0 are occupied along [0, 8] / [0, 10] and
     # not beyond (row 81 spans y in [8.05, 8.15], column 101 x in [10.05, 10.15])
     assert g[:81, 0].all() and not g[81, 0] and g[0, :101].all() and not g[0, 101]
@@ -132,7 +170,9 @@ def test_default_world_rasterises_and_bad_walls():
 
 
 # ---------------------------------------------------------------- laser scenario
-SMALL = dataclasses.replace(sim.default_laser_config(), num_steps=60, dropout_prob=jnp.asarray(0.05))
+SMALL = dataclasses.replace(
+    sim.default_laser_config(), num_steps=60, dropout_prob=jnp.asarray(0.05)
+)
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,10 @@
 """SE(2) geometry in GTSAM's words: poses are ``(x, y, theta)`` arrays, one pose per call."""
 
-from ._angles import angle_diff as angle_diff, rotation_matrix as rotation_matrix, wrap_angle as wrap_angle
+from ._angles import (
+    angle_diff as angle_diff,
+    rotation_matrix as rotation_matrix,
+    wrap_angle as wrap_angle,
+)
 from ._se2 import (
     between as between,
     compose as compose,

@@ -10,13 +10,21 @@ def wrap_angle(theta: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
     ``wrap(theta) = ((theta + pi) mod 2 pi) - pi``. Elementwise, so any shape works. The
     derivative is 1 everywhere (the jump at the wrap has measure zero).
 
+    In floating point the formula can round to exactly ``+pi`` (e.g. ``theta`` one ulp below
+    ``-pi``, where ``theta + pi`` is a tiny negative number and its ``mod 2 pi`` rounds up to
+    ``2 pi``); such results are moved to ``-pi`` by subtracting ``2 pi``, so the range really is
+    half-open and the derivative stays 1.
+
     Static arguments: none.
     """
     theta = jnp.asarray(theta)
-    return jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+    wrapped = jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
+    return jnp.where(wrapped >= jnp.pi, wrapped - 2.0 * jnp.pi, wrapped)
 
 
-def angle_diff(a: Float[ArrayLike, "*batch"], b: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
+def angle_diff(
+    a: Float[ArrayLike, "*batch"], b: Float[ArrayLike, "*batch"]
+) -> Float[Array, "*batch"]:
     """The wrapped difference ``wrap(a - b)`` in [-pi, pi): use it for every bearing residual."""
     return wrap_angle(jnp.asarray(a) - jnp.asarray(b))
 

@@ -84,7 +84,9 @@ def exp(xi: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
     """
     xi = jnp.asarray(xi)
     if xi.shape != (3,):
-        raise ValueError(f"a tangent vector must have shape (3,) as (v_x, v_y, omega), got {xi.shape}")
+        raise ValueError(
+            f"a tangent vector must have shape (3,) as (v_x, v_y, omega), got {xi.shape}"
+        )
     vx, vy, w = xi[0], xi[1], xi[2]
     small = jnp.abs(w) < _small_angle_eps(xi.dtype)
     w_safe = jnp.where(small, jnp.ones_like(w), w)
@@ -103,7 +105,8 @@ def log(T: Float[ArrayLike, "3"]) -> Float[Array, "3"]:
     """Logarithm map SE(2) -> se(2), the inverse of :func:`exp` for ``theta`` in [-pi, pi)
     (gtsam ``Pose2.Logmap``).
 
-    ``v = V(theta)⁻¹ t`` with ``V⁻¹ = [[a, theta/2], [-theta/2, a]]``, ``a = (theta/2) cot(theta/2)``;
+    ``v = V(theta)⁻¹ t`` with ``V⁻¹ = [[a, theta/2], [-theta/2, a]]``,
+    ``a = (theta/2) cot(theta/2)``;
     a Taylor branch near ``theta = 0``. This is the pose-graph residual map of CONVENTIONS.md.
     """
     x, y, t = _split(T)

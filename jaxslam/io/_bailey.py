@@ -10,8 +10,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._carmen import _floats, _int, _read_lines, _show
 from ._errors import DataFormatError
+from ._text import (
+    parse_numbers as _floats,
+    read_text as _read_lines,
+    show_token as _show,
+    strict_int as _int,
+)
 
 _BLOCKS = {"lm": "landmarks", "wp": "waypoints"}
 

@@ -1,157 +1,29 @@
 """CARMEN laser/odometry logs (``.log`` or gzip ``.log.gz``) and the Intel raw↔GMapping matches.
 
-NumPy only, never traced. This file also holds the small private text helpers shared by the other
-sensor readers (``_read_lines``, ``_floats``, ``_read_table``); a later cleanup may merge them with
-``_text.py``.
+NumPy only, never traced. The strict text helpers it shares with the other sensor readers
+(``read_text``, ``parse_numbers``, ``read_table``, ...) live in ``_text.py``.
 """
 
 from __future__ import annotations
 
-import gzip
 import math
 import os
 import re
-import zlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
 
 from ._errors import DataFormatError
-
-# ---------------------------------------------------------------------------------------------
-# private text helpers (shared by _mrclam, _relations, _tum, _bailey)
-# ---------------------------------------------------------------------------------------------
-
-# A decimal number in plain ASCII: no nan/inf, no underscores, no Unicode digits.
-# Unambiguous (one way to match each token), so a failing match cannot backtrack exponentially.
-_NUM = r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?"
-_NUM_RE = re.compile(_NUM, re.ASCII)
-_NUMS_RE = re.compile(rf"{_NUM}(?: {_NUM})*", re.ASCII)
-_INT_RE = re.compile(r"[+-]?\d{1,15}", re.ASCII)  # at most 15 digits: exact in float64 and int64
-
-
-def _show(token: str) -> str:
-    return repr(token if len(token) <= 40 else token[:37] + "...")
-
-
-def _read_lines(path: str | os.PathLike[str], what: str) -> tuple[str, list[str]]:
-    """Read a whole text file (gzip detected by its magic bytes) as UTF-8 and split it in lines.
-
-    Every failure is a :class:`DataFormatError`: missing/unreadable file, corrupt gzip, undecodable
-    bytes (with the line they are on) and a file that holds only whitespace.
-    """
-    p = os.fspath(path)
-    try:
-        with open(p, "rb") as f:
-            data = f.read()
-    except OSError as e:
-        raise DataFormatError(p, None, f"cannot read {what}: {e.strerror or e}") from None
-    if data[:2] == b"\x1f\x8b":
-        try:
-            data = gzip.decompress(data)
-        except (OSError, EOFError, zlib.error) as e:
-            raise DataFormatError(p, None, f"corrupt gzip data in {what}: {e}") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as e:
-        line = data.count(b"\n", 0, e.start) + 1
-        msg = f"undecodable bytes in {what} (expected UTF-8 text)"
-        raise DataFormatError(p, line, msg) from None
-    if not text.strip():
-        raise DataFormatError(p, None, f"empty file (expected {what})")
-    return p, text.split("\n")
-
-
-def _floats(tokens: Sequence[str], path: str, line: int, what: str) -> np.ndarray:
-    """Parse tokens as finite float64 numbers or raise ``FILE:LINE`` naming the bad token."""
-    if not tokens:
-        return np.empty(0, dtype=np.float64)
-    if _NUMS_RE.fullmatch(" ".join(tokens)) is None:
-        for t in tokens:
-            if _NUM_RE.fullmatch(t) is None:
-                msg = f"{what}: expected a finite number, got {_show(t)}"
-                raise DataFormatError(path, line, msg)
-    out = np.array(tokens, dtype=np.float64)
-    if not np.all(np.isfinite(out)):
-        bad = tokens[int(np.argmin(np.isfinite(out)))]
-        raise DataFormatError(path, line, f"{what}: number {_show(bad)} overflows float64")
-    return out
-
-
-def _int(token: str, path: str, line: int, what: str) -> int:
-    if _INT_RE.fullmatch(token) is None:
-        raise DataFormatError(
-            path, line, f"{what}: expected an integer (at most 15 digits), got {_show(token)}"
-        )
-    return int(token)
-
-
-def _read_table(
-    path: str | os.PathLike[str],
-    ncols: int,
-    what: str,
-    columns: str,
-    int_cols: Sequence[int] = (),
-) -> tuple[str, np.ndarray, np.ndarray]:
-    """Read a whitespace table of ``ncols`` numbers per row; blank and ``#`` lines are skipped.
-
-    Returns ``(path, rows (K, ncols) float64, line numbers (K,))``. ``int_cols`` must be written
-    as integers. Raises DataFormatError for a wrong token count, a non-numeric or non-finite token,
-    or a table with no rows.
-    """
-    p, lines = _read_lines(path, what)
-    toks: list[str] = []
-    linenos: list[int] = []
-    for i, raw in enumerate(lines, start=1):
-        t = raw.split()
-        if not t or t[0].startswith("#"):
-            continue
-        if len(t) != ncols:
-            raise DataFormatError(p, i, f"expected {ncols} fields ({columns}), got {len(t)}")
-        toks.extend(t)
-        linenos.append(i)
-    if not linenos:
-        raise DataFormatError(p, None, f"no data rows (expected {what}: {columns})")
-    if _NUMS_RE.fullmatch(" ".join(toks)) is None:
-        for k, t in enumerate(toks):
-            if _NUM_RE.fullmatch(t) is None:
-                raise DataFormatError(
-                    p, linenos[k // ncols], f"expected a finite number ({columns}), got {_show(t)}"
-                )
-    rows = np.array(toks, dtype=np.float64).reshape(-1, ncols)
-    finite = np.all(np.isfinite(rows), axis=1)
-    if not np.all(finite):
-        raise DataFormatError(p, linenos[int(np.argmin(finite))], "number overflows float64")
-    for c in int_cols:
-        col = toks[c::ncols]
-        for k, t in enumerate(col):
-            if _INT_RE.fullmatch(t) is None:
-                raise DataFormatError(
-                    p,
-                    linenos[k],
-                    f"field {c + 1} must be an integer (at most 15 digits), got {_show(t)}",
-                )
-    return p, rows, np.asarray(linenos, dtype=np.int64)
-
-
-def _check_nondecreasing(t: np.ndarray, path: str, linenos: np.ndarray, what: str) -> None:
-    if t.size > 1:
-        bad = np.flatnonzero(np.diff(t) < 0)
-        if bad.size:
-            k = int(bad[0]) + 1
-            raise DataFormatError(
-                path,
-                int(linenos[k]),
-                f"{what} {float(t[k])!r} is earlier than the previous {float(t[k - 1])!r}",
-            )
-
-
-def _wrap(theta: np.ndarray) -> np.ndarray:
-    """Wrap to [-pi, pi) exactly like ``jaxslam.geometry.wrap_angle``."""
-    return np.mod(theta + np.pi, 2.0 * np.pi) - np.pi
-
+from ._posegraph import wrap_angle_np
+from ._text import (
+    parse_numbers as _floats,
+    read_table as _read_table,
+    read_text as _read_lines,
+    show_token as _show,
+    strict_int as _int,
+)
 
 # ---------------------------------------------------------------------------------------------
 # CARMEN logs
@@ -291,8 +163,15 @@ _USED = ("ODOM", "FLASER", "RLASER", "ROBOTLASER1", "PARAM")
 
 def _empty_scans() -> LaserScans:
     z = np.empty((0, 0))
-    return LaserScans(z, z.copy(), np.empty((0, 3)), np.empty((0, 3)), np.empty(0), np.empty(0),
-                      np.empty(0, dtype=np.int64))
+    return LaserScans(
+        z,
+        z.copy(),
+        np.empty((0, 3)),
+        np.empty((0, 3)),
+        np.empty(0),
+        np.empty(0),
+        np.empty(0, dtype=np.int64),
+    )
 
 
 def _param_fov(
@@ -403,8 +282,10 @@ def read_carmen(
         if kind == "ODOM":
             if len(t) != 10:
                 raise DataFormatError(
-                    p, i, f"ODOM: expected 10 fields (ODOM x y theta tv rv accel ipc_timestamp "
-                    f"ipc_hostname logger_timestamp), got {len(t)}"
+                    p,
+                    i,
+                    f"ODOM: expected 10 fields (ODOM x y theta tv rv accel ipc_timestamp "
+                    f"ipc_hostname logger_timestamp), got {len(t)}",
                 )
             v = _floats(t[1:8] + t[9:10], p, i, "ODOM")
             odom_vals.append(v[:7])
@@ -423,9 +304,11 @@ def read_carmen(
                 raise DataFormatError(p, i, f"{kind}: beam count must be positive, got {n}")
             if len(t) != n + 11:
                 raise DataFormatError(
-                    p, i, f"{kind}: expected {n + 11} fields for {n} beams (n ranges, x y theta "
+                    p,
+                    i,
+                    f"{kind}: expected {n + 11} fields for {n} beams (n ranges, x y theta "
                     "odom_x odom_y odom_theta ipc_timestamp ipc_hostname logger_timestamp), "
-                    f"got {len(t)}"
+                    f"got {len(t)}",
                 )
             _same_beams(nbeams, kind, n, p, i)
             v = _floats(t[2 : n + 9] + t[n + 10 :], p, i, kind)
@@ -447,8 +330,10 @@ def read_carmen(
             k = _int(t[9 + n], p, i, "ROBOTLASER1 num_remissions")
             if k < 0 or len(t) != n + k + 24:
                 raise DataFormatError(
-                    p, i, f"ROBOTLASER1: expected {n + k + 24} fields for {n} ranges and {k} "
-                    f"remissions, got {len(t)}"
+                    p,
+                    i,
+                    f"ROBOTLASER1: expected {n + k + 24} fields for {n} ranges and {k} "
+                    f"remissions, got {len(t)}",
                 )
             _same_beams(nbeams, kind, n, p, i)
             head = _floats(t[1:8], p, i, "ROBOTLASER1 header")
@@ -499,18 +384,31 @@ def read_carmen(
             max_range = np.full(s, mr)
         pose = rest[:, 0:3].copy()
         odom = rest[:, 3:6].copy()
-        pose[:, 2] = _wrap(pose[:, 2])
-        odom[:, 2] = _wrap(odom[:, 2])
-        return LaserScans(ranges, angles, pose, odom, rest[:, 6].copy(), max_range,
-                          np.asarray(d["line"], dtype=np.int64))
+        pose[:, 2] = wrap_angle_np(pose[:, 2])
+        odom[:, 2] = wrap_angle_np(odom[:, 2])
+        return LaserScans(
+            ranges,
+            angles,
+            pose,
+            odom,
+            rest[:, 6].copy(),
+            max_range,
+            np.asarray(d["line"], dtype=np.int64),
+        )
 
     front = build(
-        "FLASER", fov, ("laser_front_laser_fov",),
-        ("laser_front_laser_resolution", "laser_frontlaser_resolution"), ("robot_front_laser_max",),
+        "FLASER",
+        fov,
+        ("laser_front_laser_fov",),
+        ("laser_front_laser_resolution", "laser_frontlaser_resolution"),
+        ("robot_front_laser_max",),
     )
     rear = build(
-        "RLASER", rear_fov, ("laser_rear_laser_fov",),
-        ("laser_rear_laser_resolution", "laser_rearlaser_resolution"), ("robot_rear_laser_max",),
+        "RLASER",
+        rear_fov,
+        ("laser_rear_laser_fov",),
+        ("laser_rear_laser_resolution", "laser_rearlaser_resolution"),
+        ("robot_rear_laser_max",),
     )
     robot = build("ROBOTLASER1", None, (), (), ())
     if odom_vals:
@@ -518,10 +416,14 @@ def read_carmen(
     else:
         o = np.empty((0, 7))
     opose = o[:, 0:3].copy()
-    opose[:, 2] = _wrap(opose[:, 2])
+    opose[:, 2] = wrap_angle_np(opose[:, 2])
     odometry = CarmenOdometry(
-        pose=opose, tv=o[:, 3].copy(), rv=o[:, 4].copy(), accel=o[:, 5].copy(),
-        timestamp=o[:, 6].copy(), line=np.asarray(odom_lines, dtype=np.int64),
+        pose=opose,
+        tv=o[:, 3].copy(),
+        rv=o[:, 4].copy(),
+        accel=o[:, 5].copy(),
+        timestamp=o[:, 6].copy(),
+        line=np.asarray(odom_lines, dtype=np.int64),
     )
     return CarmenLog(front, rear, robot, odometry, MappingProxyType(dict(params)))
 
@@ -532,8 +434,10 @@ def _same_beams(nbeams: dict, kind: str, n: int, path: str, line: int) -> None:
     elif nbeams[kind][0] != n:
         n0, l0 = nbeams[kind]
         raise DataFormatError(
-            path, line, f"{kind}: {n} beams, but the scan on line {l0} has {n0}; scans with "
-            "different beam counts in one log are not supported"
+            path,
+            line,
+            f"{kind}: {n} beams, but the scan on line {l0} has {n0}; scans with "
+            "different beam counts in one log are not supported",
         )
 
 
@@ -565,8 +469,9 @@ def read_gfs_matches(path: str | os.PathLike[str]) -> GfsMatches:
     ``#`` lines are comments. Indices must be non-negative integers and ``raw_index`` strictly
     increasing; anything else is a :class:`DataFormatError` with ``FILE:LINE``.
     """
-    p, rows, ln = _read_table(path, 5, "GMapping match rows", "raw_index corrected_index x y theta",
-                              int_cols=(0, 1))
+    p, rows, ln = _read_table(
+        path, 5, "GMapping match rows", "raw_index corrected_index x y theta", int_cols=(0, 1)
+    )
     ri = rows[:, 0].astype(np.int64)
     ci = rows[:, 1].astype(np.int64)
     neg = (ri < 0) | (ci < 0)
@@ -577,5 +482,5 @@ def read_gfs_matches(path: str | os.PathLike[str]) -> GfsMatches:
         msg = f"raw_index {ri[k]} is not above the previous {ri[k - 1]}"
         raise DataFormatError(p, int(ln[k]), msg)
     pose = rows[:, 2:5].copy()
-    pose[:, 2] = _wrap(pose[:, 2])
+    pose[:, 2] = wrap_angle_np(pose[:, 2])
     return GfsMatches(ri, ci, pose)

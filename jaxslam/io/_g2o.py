@@ -14,17 +14,24 @@ import numpy as np
 
 from ._errors import DataFormatError
 from ._posegraph import (
+    NO_CONTENT,
+    NOT_PD,
     OBS_RANGE_BEARING,
     OBS_XY,
     GraphBuilder2D,
     PoseGraph2D,
     PoseGraph3D,
-    NO_CONTENT,
-    NOT_PD,
     first_non_pd,
     sym_from_upper,
 )
-from ._text import expect_fields, iter_tokens, parse_float, parse_int, read_lines
+from ._text import (
+    expect_fields,
+    iter_tokens,
+    parse_float,
+    parse_floats as _floats,
+    parse_int,
+    read_lines,
+)
 
 __all__ = ["read_g2o", "read_g2o_3d", "write_g2o"]
 
@@ -40,10 +47,6 @@ _TAGS_TORO = frozenset({"VERTEX2", "EDGE2", "VERTEX", "EDGE"})
 
 def _id(tok, path, line, what):
     return parse_int(tok, path, line, what, min_value=0)
-
-
-def _floats(toks, names, path, line) -> list[float]:
-    return [parse_float(t, path, line, w) for t, w in zip(toks, names)]
 
 
 def read_g2o(path: str | os.PathLike[str]) -> PoseGraph2D:
@@ -241,7 +244,7 @@ def read_g2o_3d(path: str | os.PathLike[str]) -> PoseGraph3D:
 
 
 def _fmt(values) -> str:
-    return " ".join("%.17g" % float(v) for v in values)
+    return " ".join(f"{float(v):.17g}" for v in values)
 
 
 def _open_write(path: str | os.PathLike[str]):

@@ -16,7 +16,14 @@ import numpy as np
 from ._errors import DataFormatError
 from ._g2o import _fmt, _open_write
 from ._posegraph import OBS_RANGE_BEARING, OBS_XY, GraphBuilder2D, PoseGraph2D, sym_from_upper
-from ._text import expect_fields, iter_tokens, parse_float, parse_int, read_lines
+from ._text import (
+    expect_fields,
+    iter_tokens,
+    parse_float,
+    parse_floats as _floats,
+    parse_int,
+    read_lines,
+)
 from ._toro import toro_info_matrix
 
 __all__ = ["NOISE_FORMATS", "read_load2d", "write_load2d"]
@@ -28,10 +35,6 @@ _POSE_TAGS = ("VERTEX2", "VERTEX_SE2", "VERTEX")
 _LM_TAGS = ("VERTEX_XY", "POINT2")
 _EDGE_TAGS = ("ODOMETRY", "EDGE", "EDGE2", "EDGE_SE2")
 _ZERO_DIAG = "noise matrix has a zero diagonal entry (xx, yy or θθ)"
-
-
-def _floats(toks, names, path, line) -> list[float]:
-    return [parse_float(t, path, line, w) for t, w in zip(toks, names)]
 
 
 def _edge_info(v: list[float], noise_format: str, path, line) -> np.ndarray:

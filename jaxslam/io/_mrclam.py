@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._carmen import _check_nondecreasing, _read_table
 from ._errors import DataFormatError
+from ._text import check_nondecreasing as _check_nondecreasing, read_table as _read_table
 
 ROBOT_SUBJECTS = range(1, 6)
 LANDMARK_SUBJECTS = range(6, 21)
@@ -156,8 +156,9 @@ def read_mrclam(
     code_to_subject = dict(zip(bcode.tolist(), bsub.tolist()))
 
     # Landmark ground truth
-    p, rows, ln = _read_table(files["lm"], 5, "MRCLAM landmark ground truth", "subject x y sx sy",
-                              int_cols=(0,))
+    p, rows, ln = _read_table(
+        files["lm"], 5, "MRCLAM landmark ground truth", "subject x y sx sy", int_cols=(0,)
+    )
     lsub = rows[:, 0].astype(np.int64)
     for k in range(lsub.size):
         if lsub[k] not in LANDMARK_SUBJECTS:
@@ -165,8 +166,9 @@ def read_mrclam(
         if lsub[k] in lsub[:k]:
             raise DataFormatError(p, int(ln[k]), f"landmark subject {lsub[k]} listed twice")
     if np.any(rows[:, 3:5] < 0):
-        raise DataFormatError(p, int(ln[np.argmax(np.any(rows[:, 3:5] < 0, axis=1))]),
-                              "negative standard deviation")
+        raise DataFormatError(
+            p, int(ln[np.argmax(np.any(rows[:, 3:5] < 0, axis=1))]), "negative standard deviation"
+        )
     landmark = rows[:, 1:3].copy()
     landmark_std = rows[:, 3:5].copy()
 
@@ -176,8 +178,9 @@ def read_mrclam(
     odometry_time, odometry = rows[:, 0].copy(), rows[:, 1:3].copy()
 
     # Measurements
-    p, rows, ln = _read_table(files["meas"], 4, "MRCLAM measurements", "time barcode range bearing",
-                              int_cols=(1,))
+    p, rows, ln = _read_table(
+        files["meas"], 4, "MRCLAM measurements", "time barcode range bearing", int_cols=(1,)
+    )
     _check_nondecreasing(rows[:, 0], p, ln, "time")
     if np.any(rows[:, 2] < 0):
         raise DataFormatError(p, int(ln[np.argmax(rows[:, 2] < 0)]), "negative range")

@@ -56,8 +56,64 @@ def _upper_cholesky(info: np.ndarray) -> np.ndarray:
     return np.swapaxes(np.linalg.cholesky(info), -1, -2)
 
 
+class _GraphFields:
+    """What :class:`PoseGraph2D` and :class:`PoseGraph3D` share: the pose/edge fields' validation
+    and the size and edge views derived from them (not public)."""
+
+    pose_ids: np.ndarray
+    poses: np.ndarray
+    i: np.ndarray
+    j: np.ndarray
+    z: np.ndarray
+    info: np.ndarray
+    has_vertices: bool
+
+    def _freeze_edges(self, pose_dim: int, z_dim: int, info_dim: int) -> None:
+        """Freeze and shape-check ``pose_ids, poses, i, j, z, info, has_vertices``; check ids."""
+        s = lambda name, value: object.__setattr__(self, name, value)
+        s("pose_ids", _frozen(self.pose_ids, np.int64, (None,), "pose_ids"))
+        p = self.pose_ids.shape[0]
+        s("poses", _frozen(self.poses, np.float64, (p, pose_dim), "poses"))
+        s("i", _frozen(self.i, np.int64, (None,), "i"))
+        e = self.i.shape[0]
+        s("j", _frozen(self.j, np.int64, (e,), "j"))
+        s("z", _frozen(self.z, np.float64, (e, z_dim), "z"))
+        s("info", _frozen(self.info, np.float64, (e, info_dim, info_dim), "info"))
+        s("has_vertices", bool(self.has_vertices))
+        _check_unique(self.pose_ids, "pose_ids")
+        _check_index(self.i, p, "i")
+        _check_index(self.j, p, "j")
+
+    @property
+    def num_poses(self) -> int:
+        return self.poses.shape[0]
+
+    @property
+    def num_edges(self) -> int:
+        return self.z.shape[0]
+
+    @property
+    def edge_ids(self) -> np.ndarray:
+        """(E, 2) the source ids ``(id_i, id_j)`` of each edge."""
+        return np.stack([self.pose_ids[self.i], self.pose_ids[self.j]], axis=-1)
+
+    @property
+    def is_odometry(self) -> np.ndarray:
+        """(E,) bool: edges between consecutive ids (``|id_j - id_i| == 1``); others close loops."""
+        ids = self.edge_ids
+        return np.abs(ids[:, 1] - ids[:, 0]) == 1
+
+    @property
+    def sqrt_info(self) -> np.ndarray:
+        """(E, n, n) upper-triangular ``L`` with ``Lᵀ L = info`` (Cholesky); whitens ``r = L e``.
+
+        ``n = 3`` in 2D; ``n = 6`` in 3D, in the order of ``info`` (g2o's).
+        """
+        return _upper_cholesky(self.info)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
-class PoseGraph2D:
+class PoseGraph2D(_GraphFields):
     """A 2D pose graph (SE(2) poses, optional 2D landmarks) as read from a file.
 
     Conventions: metres and radians; poses are ``(x, y, θ)`` in the world frame with θ wrapped to
@@ -109,16 +165,9 @@ class PoseGraph2D:
     obs_kind: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0,), np.int64))
 
     def __post_init__(self):
-        s = lambda name, value: object.__setattr__(self, name, value)
-        s("pose_ids", _frozen(self.pose_ids, np.int64, (None,), "pose_ids"))
+        self._freeze_edges(3, 3, 3)
         p = self.pose_ids.shape[0]
-        s("poses", _frozen(self.poses, np.float64, (p, 3), "poses"))
-        s("i", _frozen(self.i, np.int64, (None,), "i"))
-        e = self.i.shape[0]
-        s("j", _frozen(self.j, np.int64, (e,), "j"))
-        s("z", _frozen(self.z, np.float64, (e, 3), "z"))
-        s("info", _frozen(self.info, np.float64, (e, 3, 3), "info"))
-        s("has_vertices", bool(self.has_vertices))
+        s = lambda name, value: object.__setattr__(self, name, value)
         s("landmark_ids", _frozen(self.landmark_ids, np.int64, (None,), "landmark_ids"))
         nl = self.landmark_ids.shape[0]
         s("landmarks", _frozen(self.landmarks, np.float64, (nl, 2), "landmarks"))
@@ -128,10 +177,8 @@ class PoseGraph2D:
         s("obs_z", _frozen(self.obs_z, np.float64, (m, 2), "obs_z"))
         s("obs_info", _frozen(self.obs_info, np.float64, (m, 2, 2), "obs_info"))
         s("obs_kind", _frozen(self.obs_kind, np.int64, (m,), "obs_kind"))
-        _check_unique(self.pose_ids, "pose_ids")
         _check_unique(self.landmark_ids, "landmark_ids")
-        for name in ("i", "j", "obs_pose"):
-            _check_index(getattr(self, name), p, name)
+        _check_index(self.obs_pose, p, "obs_pose")
         _check_index(self.obs_landmark, nl, "obs_landmark")
         if not np.all(np.isin(self.obs_kind, (OBS_XY, OBS_RANGE_BEARING))):
             raise ValueError("obs_kind: values must be OBS_XY (0) or OBS_RANGE_BEARING (1)")
@@ -144,15 +191,7 @@ class PoseGraph2D:
             except np.linalg.LinAlgError:
                 raise ValueError(f"{name}: matrices must be positive definite") from None
 
-    # --- sizes ---
-    @property
-    def num_poses(self) -> int:
-        return self.poses.shape[0]
-
-    @property
-    def num_edges(self) -> int:
-        return self.z.shape[0]
-
+    # --- sizes (num_poses, num_edges: see _GraphFields) ---
     @property
     def num_landmarks(self) -> int:
         return self.landmarks.shape[0]
@@ -161,23 +200,7 @@ class PoseGraph2D:
     def num_obs(self) -> int:
         return self.obs_z.shape[0]
 
-    # --- derived views ---
-    @property
-    def edge_ids(self) -> np.ndarray:
-        """(E, 2) the source ids ``(id_i, id_j)`` of each edge."""
-        return np.stack([self.pose_ids[self.i], self.pose_ids[self.j]], axis=-1)
-
-    @property
-    def is_odometry(self) -> np.ndarray:
-        """(E,) bool: edges between consecutive ids (``|id_j - id_i| == 1``); others close loops."""
-        ids = self.edge_ids
-        return np.abs(ids[:, 1] - ids[:, 0]) == 1
-
-    @property
-    def sqrt_info(self) -> np.ndarray:
-        """(E, 3, 3) upper-triangular ``L`` with ``Lᵀ L = info`` (Cholesky); whitens ``r = L e``."""
-        return _upper_cholesky(self.info)
-
+    # --- derived views (edge_ids, is_odometry, sqrt_info: see _GraphFields) ---
     @property
     def obs_sqrt_info(self) -> np.ndarray:
         """(M, 2, 2) upper-triangular ``L`` with ``Lᵀ L = obs_info``."""
@@ -204,7 +227,7 @@ class PoseGraph2D:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class PoseGraph3D:
+class PoseGraph3D(_GraphFields):
     """A 3D pose graph (SE(3)) from a g2o ``VERTEX_SE3:QUAT``/``EDGE_SE3:QUAT`` file (read-only).
 
     Conventions (g2o's): a pose or measurement is ``(x, y, z, qx, qy, qz, qw)`` — translation in
@@ -227,19 +250,7 @@ class PoseGraph3D:
     has_vertices: bool = True
 
     def __post_init__(self):
-        s = lambda name, value: object.__setattr__(self, name, value)
-        s("pose_ids", _frozen(self.pose_ids, np.int64, (None,), "pose_ids"))
-        p = self.pose_ids.shape[0]
-        s("poses", _frozen(self.poses, np.float64, (p, 7), "poses"))
-        s("i", _frozen(self.i, np.int64, (None,), "i"))
-        e = self.i.shape[0]
-        s("j", _frozen(self.j, np.int64, (e,), "j"))
-        s("z", _frozen(self.z, np.float64, (e, 7), "z"))
-        s("info", _frozen(self.info, np.float64, (e, 6, 6), "info"))
-        s("has_vertices", bool(self.has_vertices))
-        _check_unique(self.pose_ids, "pose_ids")
-        _check_index(self.i, p, "i")
-        _check_index(self.j, p, "j")
+        self._freeze_edges(7, 7, 6)
         for name in ("poses", "z"):
             norms = np.linalg.norm(getattr(self, name)[:, 3:], axis=-1)
             if not np.allclose(norms, 1.0, rtol=0, atol=1e-9):
@@ -250,30 +261,6 @@ class PoseGraph3D:
             _upper_cholesky(self.info)
         except np.linalg.LinAlgError:
             raise ValueError("info: matrices must be positive definite") from None
-
-    @property
-    def num_poses(self) -> int:
-        return self.poses.shape[0]
-
-    @property
-    def num_edges(self) -> int:
-        return self.z.shape[0]
-
-    @property
-    def edge_ids(self) -> np.ndarray:
-        """(E, 2) the source ids of each edge."""
-        return np.stack([self.pose_ids[self.i], self.pose_ids[self.j]], axis=-1)
-
-    @property
-    def is_odometry(self) -> np.ndarray:
-        """(E,) bool: edges between consecutive ids."""
-        ids = self.edge_ids
-        return np.abs(ids[:, 1] - ids[:, 0]) == 1
-
-    @property
-    def sqrt_info(self) -> np.ndarray:
-        """(E, 6, 6) upper-triangular ``L`` with ``Lᵀ L = info`` (g2o order)."""
-        return _upper_cholesky(self.info)
 
     @property
     def info_gtsam(self) -> np.ndarray:
@@ -500,4 +487,3 @@ class GraphBuilder2D:
                         local = np.array([z[0] * math.cos(z[1]), z[0] * math.sin(z[1])])
                     lms[lid] = transform_from_np(poses[pid], local)
                     lm_seen_line[lid] = line
-

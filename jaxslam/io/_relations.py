@@ -10,8 +10,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._carmen import _read_table, _wrap
 from ._errors import DataFormatError
+from ._posegraph import wrap_angle_np
+from ._text import read_table as _read_table
 
 _PLANAR_TOL = 1e-6
 
@@ -51,5 +52,5 @@ def read_relations(path: str | os.PathLike[str]) -> Relations:
             f"roll/pitch ({float(rows[k, 5])!r}, {float(rows[k, 6])!r}) must be 0 for an SE(2) "
             "relation",
         )
-    pose = np.stack([rows[:, 2], rows[:, 3], _wrap(rows[:, 7])], axis=1)
+    pose = np.stack([rows[:, 2], rows[:, 3], wrap_angle_np(rows[:, 7])], axis=1)
     return Relations(rows[:, 0].copy(), rows[:, 1].copy(), pose)

@@ -8,11 +8,14 @@ import numpy as np
 
 from ._errors import DataFormatError
 from ._posegraph import GraphBuilder2D, PoseGraph2D
-from ._text import expect_fields, iter_tokens, parse_float, parse_int, read_lines
-
-
-def _floats(toks, names, path, line) -> list[float]:
-    return [parse_float(t, path, line, w) for t, w in zip(toks, names)]
+from ._text import (
+    expect_fields,
+    iter_tokens,
+    parse_float,
+    parse_floats as _floats,
+    parse_int,
+    read_lines,
+)
 
 __all__ = ["read_toro", "toro_info_matrix"]
 

@@ -5,14 +5,14 @@ NumPy only, never traced.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from ._carmen import _check_nondecreasing, _read_table
 from ._errors import DataFormatError
+from ._posegraph import wrap_angle_np
+from ._text import check_nondecreasing as _check_nondecreasing, read_table as _read_table
 
 _QUAT_TOL = 1e-6
 
@@ -66,7 +66,7 @@ def write_tum(
             raise ValueError("timestamps must be finite")
         if T.size > 1 and np.any(np.diff(T) < 0):
             raise ValueError("timestamps must be non-decreasing")
-    theta = np.mod(P[:, 2] + np.pi, 2.0 * np.pi) - np.pi
+    theta = np.mod(P[:, 2] + np.pi, 2.0 * np.pi) - np.pi  # may give +pi (still qw >= 0)
     qz, qw = np.sin(0.5 * theta), np.cos(0.5 * theta)
     out = ["# timestamp tx ty tz qx qy qz qw"]
     cols = (T.tolist(), P[:, 0].tolist(), P[:, 1].tolist(), qz.tolist(), qw.tolist())
@@ -93,5 +93,5 @@ def read_tum(path: str | os.PathLike[str]) -> TumTrajectory:
         k = int(np.argmax(bad))
         raise DataFormatError(p, int(ln[k]), f"quaternion norm {float(norm[k])!r} is not 1")
     yaw = np.arctan2(2.0 * (qw * qz + qx * qy), qw * qw + qx * qx - qy * qy - qz * qz)
-    yaw = np.mod(yaw + math.pi, 2.0 * math.pi) - math.pi
+    yaw = wrap_angle_np(yaw)
     return TumTrajectory(rows[:, 0].copy(), np.stack([rows[:, 1], rows[:, 2], yaw], axis=1))

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .. import geometry
+from ._checks import as_float as _as_float, check_rows, check_valid
 
 
 class Alignment(eqx.Module):
@@ -22,30 +23,6 @@ class Alignment(eqx.Module):
     pose: Float[Array, "3"]
     scale: Float[Array, ""]
     count: Float[Array, ""]
-
-
-def _as_float(x) -> Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    return x
-
-
-def _check_points(x: Array, name: str) -> None:
-    if x.ndim != 2 or x.shape[1] != 2:
-        raise ValueError(f"{name} must have shape (num_points, 2), got {x.shape}")
-
-
-def check_valid(valid, n: int, name: str = "valid") -> Array:
-    """Return ``valid`` as a bool array of shape ``(n,)`` (all true when ``None``)."""
-    if valid is None:
-        return jnp.ones((n,), dtype=bool)
-    valid = jnp.asarray(valid)
-    if valid.shape != (n,):
-        raise ValueError(f"{name} must have shape ({n},) to match the points, got {valid.shape}")
-    if valid.dtype != jnp.bool_:
-        raise ValueError(f"{name} must be a boolean mask, got dtype {valid.dtype}")
-    return valid
 
 
 @functools.partial(jax.jit, static_argnames="with_scale")
@@ -87,8 +64,8 @@ def align(
     """
     source = _as_float(source)
     target = _as_float(target)
-    _check_points(source, "source")
-    _check_points(target, "target")
+    check_rows(source, "source", 2, "(num_points, 2)")
+    check_rows(target, "target", 2, "(num_points, 2)")
     if source.shape != target.shape:
         raise ValueError(
             f"source and target must have the same shape, got {source.shape} and {target.shape}"
@@ -133,7 +110,7 @@ def apply_to_points(
 ) -> Float[Array, "num_points 2"]:
     """Map points by the alignment: ``p ↦ s R(θ) p + t``. Static arguments: none."""
     points = _as_float(points)
-    _check_points(points, "points")
+    check_rows(points, "points", 2, "(num_points, 2)")
     R = geometry.rotation_matrix(alignment.pose[2])
     return alignment.scale * (points @ R.T) + alignment.pose[None, :2]
 

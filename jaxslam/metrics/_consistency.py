@@ -10,14 +10,8 @@ from jax.scipy.linalg import cho_factor, solve_triangular
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from .. import geometry
+from ._checks import as_float as _as_float
 from ._chi2 import chi2_ppf
-
-
-def _as_float(x) -> Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    return x
 
 
 def _mahalanobis(e: Array, P: Array, who: str, pname: str) -> Array:

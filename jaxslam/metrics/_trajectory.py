@@ -9,19 +9,14 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .. import geometry
-from ._alignment import Alignment, align as _align, apply_to_points, apply_to_poses, check_valid
+from ._alignment import Alignment, align as _align, apply_to_points, apply_to_poses
+from ._checks import as_float as _as_float, check_rows, check_valid, paired_rows
 
-
-def _as_float(x) -> Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    return x
+_POSES = "(num_poses, 3) as (x, y, theta)"
 
 
 def _check_poses(x: Array, name: str) -> None:
-    if x.ndim != 2 or x.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (num_poses, 3) as (x, y, theta), got {x.shape}")
+    check_rows(x, name, 3, _POSES)
 
 
 def _safe_sqrt(x: Array) -> Array:
@@ -103,16 +98,7 @@ def ate(
     Static arguments: ``align``, ``with_scale`` and the shapes.
     Batch with ``jax.vmap(ate)(estimates, references, valids)``.
     """
-    est = _as_float(estimate)
-    ref = _as_float(reference)
-    _check_poses(est, "estimate")
-    _check_poses(ref, "reference")
-    if est.shape != ref.shape:
-        raise ValueError(
-            f"estimate and reference must have the same shape, got {est.shape} and {ref.shape}"
-        )
-    dtype = jnp.promote_types(est.dtype, ref.dtype)
-    est, ref = est.astype(dtype), ref.astype(dtype)
+    est, ref, dtype = paired_rows(estimate, reference, ("estimate", "reference"), 3, _POSES)
     v = check_valid(valid, est.shape[0])
     if align:
         S = _align(est[:, :2], ref[:, :2], v, with_scale=with_scale)
@@ -178,21 +164,12 @@ def rpe(
     Static arguments: ``delta`` and the shapes. Batch with
     ``jax.vmap(lambda p, q: rpe(p, q, 5))(estimates, references)``.
     """
-    est = _as_float(estimate)
-    ref = _as_float(reference)
-    _check_poses(est, "estimate")
-    _check_poses(ref, "reference")
-    if est.shape != ref.shape:
-        raise ValueError(
-            f"estimate and reference must have the same shape, got {est.shape} and {ref.shape}"
-        )
+    est, ref, dtype = paired_rows(estimate, reference, ("estimate", "reference"), 3, _POSES)
     n = est.shape[0]
     if not isinstance(delta, (int, np.integer)) or isinstance(delta, bool):
         raise TypeError(f"delta must be a Python int (static), got {type(delta).__name__}")
     if not 1 <= delta < n:
         raise ValueError(f"delta must satisfy 1 <= delta < num_poses = {n}, got {delta}")
-    dtype = jnp.promote_types(est.dtype, ref.dtype)
-    est, ref = est.astype(dtype), ref.astype(dtype)
     v = check_valid(valid, n)
     pv = v[:-delta] & v[delta:]
     zero = jnp.zeros((), dtype)
@@ -412,17 +389,7 @@ def landmark_rmse(
     Static arguments: ``align``, ``with_scale`` and the shapes.
     Batch with ``jax.vmap(landmark_rmse)(estimates, truths, valids)``.
     """
-    est = _as_float(estimate)
-    tru = _as_float(truth)
-    for arr, name in ((est, "estimate"), (tru, "truth")):
-        if arr.ndim != 2 or arr.shape[1] != 2:
-            raise ValueError(f"{name} must have shape (num_landmarks, 2), got {arr.shape}")
-    if est.shape != tru.shape:
-        raise ValueError(
-            f"estimate and truth must have the same shape, got {est.shape} and {tru.shape}"
-        )
-    dtype = jnp.promote_types(est.dtype, tru.dtype)
-    est, tru = est.astype(dtype), tru.astype(dtype)
+    est, tru, dtype = paired_rows(estimate, truth, ("estimate", "truth"), 2, "(num_landmarks, 2)")
     v = check_valid(valid, est.shape[0])
     if align:
         S = _align(est, tru, v, with_scale=with_scale)

@@ -29,7 +29,9 @@ def _check(name: str, a: Float[ArrayLike, "..."], n: int, what: str) -> Array:
     return a
 
 
-def odometry_motion(x: Float[ArrayLike, "3"], u: Float[ArrayLike, "3"], w: Float[ArrayLike, "3"]) -> Pose2:
+def odometry_motion(
+    x: Float[ArrayLike, "3"], u: Float[ArrayLike, "3"], w: Float[ArrayLike, "3"]
+) -> Pose2:
     """Odometry-increment motion: ``x' = x ⊕ (u + w)`` (``geometry.compose``).
 
     ``u = (dx, dy, dtheta)`` is the pose increment measured in the robot frame at ``x`` (metres,
@@ -53,7 +55,9 @@ def odometry_motion(x: Float[ArrayLike, "3"], u: Float[ArrayLike, "3"], w: Float
     return geometry.compose(x, u + w)
 
 
-def distance_turn_motion(x: Float[ArrayLike, "3"], u: Float[ArrayLike, "2"], w: Float[ArrayLike, "2"]) -> Pose2:
+def distance_turn_motion(
+    x: Float[ArrayLike, "3"], u: Float[ArrayLike, "2"], w: Float[ArrayLike, "2"]
+) -> Pose2:
     """Distance-and-turn motion: drive ``u_d`` along the current heading, then turn by ``u_theta``.
 
     ``x' = x + (u_d + w_d) cos(theta + w_theta)``, ``y' = y + (u_d + w_d) sin(theta + w_theta)``,
@@ -98,7 +102,9 @@ def _sinc_half(phi: Float[Array, ""]) -> Float[Array, ""]:
     return jnp.where(small, series, big)
 
 
-def velocity_motion(x: Float[ArrayLike, "3"], u: Float[ArrayLike, "3"], w: Float[ArrayLike, "2"]) -> Pose2:
+def velocity_motion(
+    x: Float[ArrayLike, "3"], u: Float[ArrayLike, "3"], w: Float[ArrayLike, "2"]
+) -> Pose2:
     """Unicycle (velocity) motion, integrated exactly along a circular arc.
 
     With travelled distance ``d = v dt + w_d`` and turn ``phi = omega dt + w_theta``, the robot

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import geometry
-from .._types import Point2, Pose2, Scalar
+from .._types import Point2, Scalar
 from ._motion import _check
 
 

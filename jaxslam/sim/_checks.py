@@ -12,7 +12,12 @@ def float_array(name: str, value, shape: tuple[int | None, ...], what: str) -> A
     if not jnp.issubdtype(a.dtype, jnp.floating):
         a = a.astype(jnp.zeros(()).dtype)
     if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
-        want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+        want = (
+            "("
+            + ", ".join("N" if s is None else str(s) for s in shape)
+            + ("," if len(shape) == 1 else "")
+            + ")"
+        )
         raise ValueError(f"{name} must have shape {want} as {what}, got shape {a.shape}")
     return a
 
@@ -35,19 +40,30 @@ def check_value(name: str, value, ok, what: str) -> None:
 
 
 def check_cov(name: str, value, n: int) -> None:
-    """A concrete ``value`` must be a symmetric positive-definite (n, n) matrix (Cholesky succeeds)."""
+    """A concrete ``value`` must be a symmetric positive-definite (n, n) matrix.
+
+    Positive definite means its Cholesky factorisation succeeds.
+    """
     v = concrete(value)
     if v is None:
         return
     if not np.all(np.isfinite(v)) or not np.allclose(v, v.T, rtol=1e-6, atol=1e-12):
-        raise ValueError(f"{name} must be a finite symmetric ({n}, {n}) covariance, got {v.tolist()}")
+        raise ValueError(
+            f"{name} must be a finite symmetric ({n}, {n}) covariance, got {v.tolist()}"
+        )
     try:
         np.linalg.cholesky(v.astype(np.float64))
     except np.linalg.LinAlgError:
-        raise ValueError(f"{name} must be positive definite (its Cholesky factorisation failed), got {v.tolist()}") from None
+        raise ValueError(
+            f"{name} must be positive definite (its Cholesky factorisation failed), "
+            f"got {v.tolist()}"
+        ) from None
 
 
 def check_static_int(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be a Python int >= {minimum} (it is static: it sets a shape), got {value!r}")
+        raise ValueError(
+            f"{name} must be a Python int >= {minimum} (it is static: it sets a shape), "
+            f"got {value!r}"
+        )
     return int(value)

@@ -8,12 +8,11 @@ import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from .._types import PRNGKey
-from ._checks import check_cov, check_static_int, check_value, float_array
+from ._checks import check_static_int, check_value, float_array
 from ._occupancy import default_room_waypoints, default_walls
 from ._odometry import noisy_increments
 from ._raycast import beam_angles, raycast_segments
-from ._scenario import _arr
-from ._trajectory import follow_waypoints
+from ._scenario import _arr, _check_vehicle, _drive
 
 
 class LaserConfig(eqx.Module):
@@ -40,20 +39,10 @@ class LaserConfig(eqx.Module):
 
     def __check_init__(self):
         float_array("walls", self.walls, (None, 2, 2), "segments [[x0, y0], [x1, y1]]")
-        float_array("waypoints", self.waypoints, (None, 2), "rows (x, y)")
-        float_array("x0", self.x0, (3,), "(x, y, theta)")
-        for name in ("speed", "dt", "max_turn_rate", "waypoint_radius", "fov", "max_range", "range_sigma"):
-            float_array(name, getattr(self, name), (), "a scalar")
+        float_array("range_sigma", self.range_sigma, (), "a scalar")
         float_array("dropout_prob", self.dropout_prob, (), "a scalar")
-        float_array("odometry_cov", self.odometry_cov, (3, 3), "a (3, 3) covariance of (dx, dy, dtheta)")
-        check_cov("odometry_cov", self.odometry_cov, 3)
-        check_static_int("num_steps", self.num_steps, 1)
         check_static_int("n_beams", self.n_beams, 1)
-        if self.waypoints.shape[0] < 1:
-            raise ValueError("waypoints must hold at least one (x, y) row")
-        check_value("dt", self.dt, lambda v: v > 0, "> 0")
-        check_value("max_range", self.max_range, lambda v: v > 0, "> 0")
-        check_value("fov", self.fov, lambda v: (v > 0) & (v <= 2 * np.pi + 1e-9), "in (0, 2 pi]")
+        _check_vehicle(self)
         check_value("range_sigma", self.range_sigma, lambda v: v >= 0, ">= 0")
         check_value("dropout_prob", self.dropout_prob, lambda p: (p >= 0) & (p <= 1), "in [0, 1]")
 
@@ -100,7 +89,9 @@ class LaserRun(eqx.Module):
     odometry: Float[Array, "num_steps 3"]  # noisy increments
     odometry_cov: Float[Array, "3 3"]
     scans: Float[Array, "num_steps n_beams"]  # ranges (m); max_range = no echo
-    true_scans: Float[Array, "num_steps n_beams"]  # exact ranges (max_range where nothing is in range)
+    true_scans: Float[
+        Array, "num_steps n_beams"
+    ]  # exact ranges (max_range where nothing is in range)
     hit: Bool[Array, "num_steps n_beams"]  # a wall echo was returned (in range and not dropped)
     beam_angles: Float[Array, " n_beams"]  # robot frame
     max_range: Float[Array, ""]
@@ -123,27 +114,20 @@ def simulate_laser_run(config: LaserConfig, *, key: PRNGKey) -> LaserRun:
     c = config
     dtype = jnp.asarray(c.x0).dtype
     cast = lambda a: jnp.asarray(a).astype(dtype)
-    traj = follow_waypoints(
-        cast(c.x0),
-        cast(c.waypoints),
-        speed=cast(c.speed),
-        dt=cast(c.dt),
-        max_turn_rate=cast(c.max_turn_rate),
-        waypoint_radius=cast(c.waypoint_radius),
-        num_steps=c.num_steps,
-        loop=c.loop,
-    )
+    traj = _drive(c, cast)
     k_odo, k_noise, k_drop = jr.split(key, 3)
     odometry = noisy_increments(traj.increments, cast(c.odometry_cov), key=k_odo)
     walls, fov, max_range = cast(c.walls), cast(c.fov), cast(c.max_range)
-    true_scans = jax.vmap(lambda x: raycast_segments(x, walls, n_beams=c.n_beams, fov=fov, max_range=max_range))(
-        traj.poses[1:]
-    )
+    true_scans = jax.vmap(
+        lambda x: raycast_segments(x, walls, n_beams=c.n_beams, fov=fov, max_range=max_range)
+    )(traj.poses[1:])
     shape = true_scans.shape
     in_range = true_scans < max_range
     kept = jr.uniform(k_drop, shape, dtype) >= cast(c.dropout_prob)
     hit = in_range & kept
-    noisy = jnp.clip(true_scans + cast(c.range_sigma) * jr.normal(k_noise, shape, dtype), 0.0, max_range)
+    noisy = jnp.clip(
+        true_scans + cast(c.range_sigma) * jr.normal(k_noise, shape, dtype), 0.0, max_range
+    )
     scans = jnp.where(hit, noisy, jnp.full_like(noisy, max_range))
     return LaserRun(
         poses=traj.poses,

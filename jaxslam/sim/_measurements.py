@@ -12,18 +12,24 @@ from ._checks import check_cov, check_static_int, check_value, float_array
 
 
 class Observations(eqx.Module):
-    """Range-bearing observations from one pose, padded to ``max_obs`` slots (vmap adds a time axis).
+    """Range-bearing observations from one pose, padded to ``max_obs`` slots (vmap: a time axis).
 
     Slot order: the visible landmarks by increasing true range (ties by landmark id), then the
     padded slots. Padded slots have ``valid = False``, ``z = 0``, ``ids = true_ids = -1``.
     """
 
-    z: Float[Array, "max_obs 2"]  # [range (m), bearing (rad, wrapped)] — Probabilistic Robotics order
+    z: Float[
+        Array, "max_obs 2"
+    ]  # [range (m), bearing (rad, wrapped)] — Probabilistic Robotics order
     ids: Int[Array, " max_obs"]  # landmark id as reported (true id when ids are known, else -1)
-    true_ids: Int[Array, " max_obs"]  # the landmark each valid slot came from (for scoring association)
+    true_ids: Int[
+        Array, " max_obs"
+    ]  # the landmark each valid slot came from (for scoring association)
     valid: Bool[Array, " max_obs"]
     outlier: Bool[Array, " max_obs"]  # valid slots whose z was replaced by clutter
-    num_visible: Int[Array, ""]  # landmarks in range and fov; > max_obs means the farthest were dropped
+    num_visible: Int[
+        Array, ""
+    ]  # landmarks in range and fov; > max_obs means the farthest were dropped
 
 
 def observe_landmarks(
@@ -74,7 +80,9 @@ def observe_landmarks(
     check_value("max_range", max_range, lambda v: v > 0, "> 0")
     check_value("fov", fov, lambda v: (v > 0) & (v <= 2 * jnp.pi + 1e-9), "in (0, 2 pi]")
     check_value("outlier_prob", outlier_prob, lambda p: (p >= 0) & (p <= 1), "in [0, 1]")
-    max_range, fov, outlier_prob = (jnp.asarray(v).astype(dtype) for v in (max_range, fov, outlier_prob))
+    max_range, fov, outlier_prob = (
+        jnp.asarray(v).astype(dtype) for v in (max_range, fov, outlier_prob)
+    )
     num_lm = landmarks.shape[0]
 
     zt = jax.vmap(models.range_bearing, in_axes=(None, 0))(pose, landmarks)  # (L, 2)

@@ -31,7 +31,17 @@ _DEFAULT_WALLS = np.array(
 
 # A loop through the free space of the default room, through the door and back (x, y, metres).
 _DEFAULT_WAYPOINTS = np.array(
-    [[1.5, 1.5], [4.5, 1.2], [5.2, 4.0], [8.5, 4.0], [8.5, 6.8], [8.5, 1.2], [7.0, 4.0], [4.5, 4.0], [1.5, 6.5]]
+    [
+        [1.5, 1.5],
+        [4.5, 1.2],
+        [5.2, 4.0],
+        [8.5, 4.0],
+        [8.5, 6.8],
+        [8.5, 1.2],
+        [7.0, 4.0],
+        [4.5, 4.0],
+        [1.5, 6.5],
+    ]
 )
 
 
@@ -49,7 +59,7 @@ def default_walls(*, dtype=None) -> Float[Array, "11 2 2"]:
 
 
 def default_room_waypoints(*, dtype=None) -> Float[Array, "9 2"]:
-    """Waypoints (metres) of a loop through the free space of :func:`default_walls` (via the door)."""
+    """Waypoints (metres) of a loop through the free space of :func:`default_walls` (the door)."""
     return jnp.asarray(_DEFAULT_WAYPOINTS, dtype=dtype or jnp.zeros(()).dtype)
 
 

@@ -36,7 +36,9 @@ def noisy_increments(
     Static arguments: none.
     """
     increments = float_array("increments", increments, (None, 3), "rows (dx, dy, dtheta)")
-    cov = float_array("cov", cov, (3, 3), "a (3, 3) covariance of (dx, dy, dtheta)").astype(increments.dtype)
+    cov = float_array("cov", cov, (3, 3), "a (3, 3) covariance of (dx, dy, dtheta)").astype(
+        increments.dtype
+    )
     check_cov("cov", cov, 3)
     L = jnp.linalg.cholesky(cov)
     eps = jr.normal(key, increments.shape, increments.dtype)

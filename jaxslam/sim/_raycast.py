@@ -7,7 +7,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 
-def beam_angles(n_beams: int, fov: float | Float[ArrayLike, ""], *, dtype=None) -> Float[Array, " n_beams"]:
+def beam_angles(
+    n_beams: int, fov: float | Float[ArrayLike, ""], *, dtype=None
+) -> Float[Array, " n_beams"]:
     """Beam bearings in the robot frame: beam ``i`` of ``n`` at ``-fov/2 + i * fov / (n - 1)``.
 
     This is the CARMEN convention of CONVENTIONS.md (beam 0 on the right, counter-clockwise). With
@@ -39,7 +41,9 @@ def _as_float(x, dtype):
 def _check_walls(walls) -> Array:
     walls = jnp.asarray(walls)
     if walls.ndim != 3 or walls.shape[1:] != (2, 2):
-        raise ValueError(f"walls must have shape (num_walls, 2, 2) as [[x0, y0], [x1, y1]], got {walls.shape}")
+        raise ValueError(
+            f"walls must have shape (num_walls, 2, 2) as [[x0, y0], [x1, y1]], got {walls.shape}"
+        )
     return walls
 
 

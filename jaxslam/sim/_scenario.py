@@ -22,6 +22,37 @@ def _arr(x):
     return a if jnp.issubdtype(a.dtype, jnp.floating) else a.astype(jnp.zeros(()).dtype)
 
 
+def _check_vehicle(cfg) -> None:
+    """Checks shared by the scenario configs: path, vehicle, odometry noise and sensor geometry."""
+    float_array("waypoints", cfg.waypoints, (None, 2), "rows (x, y)")
+    float_array("x0", cfg.x0, (3,), "(x, y, theta)")
+    for name in ("speed", "dt", "max_turn_rate", "waypoint_radius", "max_range", "fov"):
+        float_array(name, getattr(cfg, name), (), "a scalar")
+    float_array("odometry_cov", cfg.odometry_cov, (3, 3), "a (3, 3) covariance of (dx, dy, dtheta)")
+    check_cov("odometry_cov", cfg.odometry_cov, 3)
+    check_static_int("num_steps", cfg.num_steps, 1)
+    if cfg.waypoints.shape[0] < 1:
+        raise ValueError("waypoints must hold at least one (x, y) row")
+    check_value("dt", cfg.dt, lambda v: v > 0, "> 0")
+    check_value("max_range", cfg.max_range, lambda v: v > 0, "> 0")
+    check_value("fov", cfg.fov, lambda v: (v > 0) & (v <= 2 * np.pi + 1e-9), "in (0, 2 pi]")
+
+
+def _drive(cfg, cast, **motion):
+    """``follow_waypoints`` with a config's path and vehicle fields cast to one dtype."""
+    return follow_waypoints(
+        cast(cfg.x0),
+        cast(cfg.waypoints),
+        speed=cast(cfg.speed),
+        dt=cast(cfg.dt),
+        max_turn_rate=cast(cfg.max_turn_rate),
+        waypoint_radius=cast(cfg.waypoint_radius),
+        num_steps=cfg.num_steps,
+        loop=cfg.loop,
+        **motion,
+    )
+
+
 class LandmarkConfig(eqx.Module):
     """Everything :func:`simulate` needs: the world, the vehicle, the noise and the sensor.
 
@@ -39,7 +70,9 @@ class LandmarkConfig(eqx.Module):
     max_turn_rate: Float[Array, ""] = eqx.field(converter=_arr)  # rad/s
     waypoint_radius: Float[Array, ""] = eqx.field(converter=_arr)  # m
     odometry_cov: Float[Array, "3 3"] = eqx.field(converter=_arr)  # Q of (dx, dy, dtheta) per step
-    velocity_alphas: Float[Array, "4"] = eqx.field(converter=_arr)  # true motion noise, velocity_noise_cov
+    velocity_alphas: Float[Array, "4"] = eqx.field(
+        converter=_arr
+    )  # true motion noise, velocity_noise_cov
     velocity_floor: Float[Array, ""] = eqx.field(converter=_arr)  # variance floor, m² and rad²
     R: Float[Array, "2 2"] = eqx.field(converter=_arr)  # [range, bearing] noise covariance
     max_range: Float[Array, ""] = eqx.field(converter=_arr)  # m
@@ -52,23 +85,13 @@ class LandmarkConfig(eqx.Module):
 
     def __check_init__(self):
         float_array("landmarks", self.landmarks, (None, 2), "rows (x, y)")
-        float_array("waypoints", self.waypoints, (None, 2), "rows (x, y)")
-        float_array("x0", self.x0, (3,), "(x, y, theta)")
-        for name in ("speed", "dt", "max_turn_rate", "waypoint_radius", "velocity_floor", "max_range", "fov"):
-            float_array(name, getattr(self, name), (), "a scalar")
+        float_array("velocity_floor", self.velocity_floor, (), "a scalar")
         float_array("outlier_prob", self.outlier_prob, (), "a scalar")
-        float_array("odometry_cov", self.odometry_cov, (3, 3), "a (3, 3) covariance of (dx, dy, dtheta)")
         float_array("velocity_alphas", self.velocity_alphas, (4,), "(a1, a2, a3, a4)")
         float_array("R", self.R, (2, 2), "a (2, 2) covariance in [range, bearing] order")
-        check_cov("odometry_cov", self.odometry_cov, 3)
         check_cov("R", self.R, 2)
-        check_static_int("num_steps", self.num_steps, 1)
         check_static_int("max_obs", self.max_obs, 1)
-        if self.waypoints.shape[0] < 1:
-            raise ValueError("waypoints must hold at least one (x, y) row")
-        check_value("dt", self.dt, lambda v: v > 0, "> 0")
-        check_value("max_range", self.max_range, lambda v: v > 0, "> 0")
-        check_value("fov", self.fov, lambda v: (v > 0) & (v <= 2 * np.pi + 1e-9), "in (0, 2 pi]")
+        _check_vehicle(self)
         check_value("outlier_prob", self.outlier_prob, lambda p: (p >= 0) & (p <= 1), "in [0, 1]")
         check_value("velocity_alphas", self.velocity_alphas, lambda a: a >= 0, ">= 0")
         check_value("velocity_floor", self.velocity_floor, lambda f: f > 0, "> 0")
@@ -81,7 +104,8 @@ def default_landmark_config(*, dtype=None) -> LandmarkConfig:
     origin heading +x and drives the square ``(8,0) → (8,8) → (0,8) → (0,0)`` at 1 m/s with
     ``dt = 0.25`` s (turn rate <= 1 rad/s, switching radius 0.5 m) for 150 steps (one lap is
     about 130 steps). Odometry noise ``Q = diag(0.02², 0.01², 0.005²)`` per step (m², m², rad²);
-    true motion noise (velocity model) alphas ``(0.01, 0.001, 0.0005, 0.01)``, floor 1e-10; sensor ``max_range = 6`` m, ``fov = pi``,
+    true motion noise (velocity model) alphas ``(0.01, 0.001, 0.0005, 0.01)``, floor 1e-10;
+    sensor ``max_range = 6`` m, ``fov = pi``,
     ``R = diag(0.1², 0.02²)`` in [range, bearing] order, no outliers, ``max_obs = 8``, ids known.
 
     Args:
@@ -167,15 +191,9 @@ def simulate(config: LandmarkConfig, *, key: PRNGKey) -> LandmarkRun:
     dtype = jnp.asarray(c.x0).dtype
     cast = lambda a: jnp.asarray(a).astype(dtype)
     k_motion, k_odo, k_obs = jr.split(key, 3)
-    traj = follow_waypoints(
-        cast(c.x0),
-        cast(c.waypoints),
-        speed=cast(c.speed),
-        dt=cast(c.dt),
-        max_turn_rate=cast(c.max_turn_rate),
-        waypoint_radius=cast(c.waypoint_radius),
-        num_steps=c.num_steps,
-        loop=c.loop,
+    traj = _drive(
+        c,
+        cast,
         key=k_motion,
         velocity_alphas=cast(c.velocity_alphas),
         velocity_floor=cast(c.velocity_floor),
@@ -251,7 +269,10 @@ def to_load2d(run: LandmarkRun, *, include_outliers: bool = False) -> Load2DArra
     if R.shape != (2, 2):
         raise ValueError(f"run.R must be (2, 2) (a single run, not a batch), got shape {R.shape}")
     if R[0, 1] != 0.0 or R[1, 0] != 0.0:
-        raise ValueError(f"run.R must be diagonal to be written as [sigma_range, sigma_bearing], got {R.tolist()}")
+        raise ValueError(
+            "run.R must be diagonal to be written as [sigma_range, sigma_bearing], "
+            f"got {R.tolist()}"
+        )
     odo = np.asarray(run.odometry, dtype=np.float64)
     T = odo.shape[0]
     valid = np.asarray(run.valid)
@@ -299,12 +320,20 @@ def to_pose_graph(run: LandmarkRun, *, include_outliers: bool = False):
     first = {}
     for m, l in enumerate(arrays.landmark.tolist()):
         first.setdefault(int(l), m)
-    landmarks = np.stack(
-        [
-            np.asarray(models.inverse_range_bearing(poses_arr[arrays.pose[first[int(l)]]], arrays.z[first[int(l)]]))
-            for l in seen.tolist()
-        ]
-    ) if seen.size else np.zeros((0, 2))
+    landmarks = (
+        np.stack(
+            [
+                np.asarray(
+                    models.inverse_range_bearing(
+                        poses_arr[arrays.pose[first[int(l)]]], arrays.z[first[int(l)]]
+                    )
+                )
+                for l in seen.tolist()
+            ]
+        )
+        if seen.size
+        else np.zeros((0, 2))
+    )
     info = np.linalg.inv(arrays.odom_cov)
     info = 0.5 * (info + np.swapaxes(info, -1, -2))
     obs_info = np.zeros((arrays.z.shape[0], 2, 2))

@@ -3,9 +3,8 @@
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
-
 import jax.random as jr
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .. import geometry, models
 from .._types import PRNGKey
@@ -27,7 +26,9 @@ class Trajectory(eqx.Module):
     motion_noise: Float[Array, "num_steps 2"]  # (w_d m, w_theta rad) of models.velocity_motion
     increments: Float[Array, "num_steps 3"]  # (dx, dy, dtheta), robot frame
     waypoint_index: Int[Array, " num_steps"]  # the waypoint steered toward during step t
-    finished: Bool[Array, " num_steps"]  # True once a non-looping route is complete (then v = omega = 0)
+    finished: Bool[
+        Array, " num_steps"
+    ]  # True once a non-looping route is complete (then v = omega = 0)
 
 
 def _increments(poses: Array) -> Array:
@@ -37,7 +38,9 @@ def _increments(poses: Array) -> Array:
 def integrate_velocity(
     x0: Float[ArrayLike, "3"], controls: Float[ArrayLike, "num_steps 3"]
 ) -> Float[Array, "num_poses 3"]:
-    """Poses reached by applying velocity commands exactly: ``x_{t+1} = velocity_motion(x_t, u_t, 0)``.
+    """Poses reached by applying velocity commands exactly.
+
+    ``x_{t+1} = velocity_motion(x_t, u_t, 0)``.
 
     Each ``u_t = (v, omega, dt)`` moves the robot along an arc of length ``v dt`` turning by
     ``omega dt`` (:func:`jaxslam.models.velocity_motion`). ``lax.scan`` over the steps.
@@ -128,12 +131,16 @@ def follow_waypoints(
     check_value("speed", speed, lambda v: v >= 0, ">= 0")
     check_value("max_turn_rate", max_turn_rate, lambda v: v >= 0, ">= 0")
     check_value("waypoint_radius", waypoint_radius, lambda v: v >= 0, ">= 0")
-    speed, dt, w_max, radius = (jnp.asarray(v).astype(dtype) for v in (speed, dt, max_turn_rate, waypoint_radius))
+    speed, dt, w_max, radius = (
+        jnp.asarray(v).astype(dtype) for v in (speed, dt, max_turn_rate, waypoint_radius)
+    )
     zero = jnp.zeros((2,), dtype)
     if key is not None:
         if velocity_alphas is None:
             raise ValueError("velocity_alphas must be given with key (the motion noise model)")
-        alphas = float_array("velocity_alphas", velocity_alphas, (4,), "(a1, a2, a3, a4)").astype(dtype)
+        alphas = float_array("velocity_alphas", velocity_alphas, (4,), "(a1, a2, a3, a4)").astype(
+            dtype
+        )
         check_value("velocity_alphas", alphas, lambda a: a >= 0, ">= 0")
         check_value("velocity_floor", velocity_floor, lambda f: f > 0, "> 0")
         floor = jnp.asarray(velocity_floor).astype(dtype)

@@ -1,4 +1,4 @@
-"""Landmark worlds: uniform random (optionally with a minimum separation), grids, Bailey map files."""
+"""Landmark worlds: uniform random (optionally a minimum separation), grids, Bailey map files."""
 
 import os
 
@@ -80,7 +80,9 @@ def random_landmarks(
         return (placed, feasible & jnp.any(ok)), None
 
     init = (jnp.zeros((num_landmarks, 2), dtype), jnp.array(True))
-    (placed, feasible), _ = jax.lax.scan(place, init, (jnp.arange(num_landmarks), jr.split(key, num_landmarks)))
+    (placed, feasible), _ = jax.lax.scan(
+        place, init, (jnp.arange(num_landmarks), jr.split(key, num_landmarks))
+    )
     return eqx.error_if(
         placed,
         ~feasible,
@@ -141,4 +143,6 @@ def world_from_bailey(path: str | os.PathLike[str], *, dtype=None) -> LandmarkWo
     else:
         landmarks, waypoints = out
     dtype = dtype or jnp.zeros(()).dtype
-    return LandmarkWorld(landmarks=jnp.asarray(landmarks, dtype=dtype), waypoints=jnp.asarray(waypoints, dtype=dtype))
+    return LandmarkWorld(
+        landmarks=jnp.asarray(landmarks, dtype=dtype), waypoints=jnp.asarray(waypoints, dtype=dtype)
+    )
