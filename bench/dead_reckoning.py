@@ -68,7 +68,9 @@ def main(argv=None):
 
     R = args.runs
     ub = jnp.asarray(u)[None] + 0.01 * jnp.asarray(rng.standard_normal((R, T, 2)))
-    many = jax.jit(jax.vmap(lambda uu: filters.dead_reckon(models.distance_turn_motion, b0, uu, Qs).cov[-1]))
+    many = jax.jit(
+        jax.vmap(lambda uu: filters.dead_reckon(models.distance_turn_motion, b0, uu, Qs).cov[-1])
+    )
     t_many = time_jax(many, ub, repeats=3)
 
     result = {
@@ -81,10 +83,13 @@ def main(argv=None):
         "final_cov_max_rel_diff_vs_filterpy": max_diff,
     }
     path = write_result("dead_reckoning", result)
-    print(f"filterpy {T / fp['steady_s']:.0f} steps/s; jaxslam {T / t_one['steady_s']:.0f} steps/s "
-          f"(x{result['ratio_one_run_vs_filterpy']:.1f}); vmap {R} runs "
-          f"{R * T / t_many['steady_s']:.0f} run-steps/s (x{result['ratio_vmap_per_run_vs_filterpy']:.1f}); "
-          f"final cov rel diff {max_diff:.1e}; wrote {path}")
+    print(
+        f"filterpy {T / fp['steady_s']:.0f} steps/s; jaxslam {T / t_one['steady_s']:.0f} steps/s "
+        f"(x{result['ratio_one_run_vs_filterpy']:.1f}); vmap {R} runs "
+        f"{R * T / t_many['steady_s']:.0f} run-steps/s "
+        f"(x{result['ratio_vmap_per_run_vs_filterpy']:.1f}); "
+        f"final cov rel diff {max_diff:.1e}; wrote {path}"
+    )
 
 
 if __name__ == "__main__":

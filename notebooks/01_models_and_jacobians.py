@@ -55,16 +55,22 @@ us = jnp.abs(jr.normal(k2, (n_points, 2)))
 w0 = jnp.zeros(2)
 A, W = jax.vmap(lambda x, u: models.jacobians(models.distance_turn_motion, x, u, w0))(xs, us)
 th, ud = xs[:, 2], us[:, 0]
-A_hand = jnp.stack([
-    jnp.stack([jnp.ones_like(th), jnp.zeros_like(th), -ud * jnp.sin(th)], -1),
-    jnp.stack([jnp.zeros_like(th), jnp.ones_like(th), ud * jnp.cos(th)], -1),
-    jnp.stack([jnp.zeros_like(th), jnp.zeros_like(th), jnp.ones_like(th)], -1),
-], 1)
-W_hand = jnp.stack([
-    jnp.stack([jnp.cos(th), -ud * jnp.sin(th)], -1),
-    jnp.stack([jnp.sin(th), ud * jnp.cos(th)], -1),
-    jnp.stack([jnp.zeros_like(th), jnp.ones_like(th)], -1),
-], 1)
+A_hand = jnp.stack(
+    [
+        jnp.stack([jnp.ones_like(th), jnp.zeros_like(th), -ud * jnp.sin(th)], -1),
+        jnp.stack([jnp.zeros_like(th), jnp.ones_like(th), ud * jnp.cos(th)], -1),
+        jnp.stack([jnp.zeros_like(th), jnp.zeros_like(th), jnp.ones_like(th)], -1),
+    ],
+    1,
+)
+W_hand = jnp.stack(
+    [
+        jnp.stack([jnp.cos(th), -ud * jnp.sin(th)], -1),
+        jnp.stack([jnp.sin(th), ud * jnp.cos(th)], -1),
+        jnp.stack([jnp.zeros_like(th), jnp.ones_like(th)], -1),
+    ],
+    1,
+)
 err_A = float(jnp.max(jnp.abs(A - A_hand)))
 err_W = float(jnp.max(jnp.abs(W - W_hand)))
 print(f"distance-turn: max |A_autodiff - A_hand| = {err_A:.1e}, max |W - W_hand| = {err_W:.1e}")
@@ -85,10 +91,13 @@ dx, dy = points[:, 0] - poses[:, 0], points[:, 1] - poses[:, 1]
 d2 = dx**2 + dy**2
 d = jnp.sqrt(d2)
 z0 = jnp.zeros_like(d)
-H_hand = jnp.stack([
-    jnp.stack([-dx / d, -dy / d, z0, dx / d, dy / d], -1),
-    jnp.stack([dy / d2, -dx / d2, z0 - 1.0, -dy / d2, dx / d2], -1),
-], 1)
+H_hand = jnp.stack(
+    [
+        jnp.stack([-dx / d, -dy / d, z0, dx / d, dy / d], -1),
+        jnp.stack([dy / d2, -dx / d2, z0 - 1.0, -dy / d2, dx / d2], -1),
+    ],
+    1,
+)
 err_H = float(jnp.max(jnp.abs(H - H_hand)))
 print(f"range-bearing: max |H_autodiff - H_hand| = {err_H:.1e}")
 assert err_H < 1e-9
@@ -116,15 +125,18 @@ for hz in (10, 100):
         filters.dead_reckon(models.velocity_motion, b0, u, Qc),
     )
 for hz, (prop, const) in results.items():
-    print(f"{hz:4d} Hz: motion-proportional σ_xy = {float(jnp.sqrt(jnp.trace(prop.cov[-1][:2, :2]))):.3f} m, "
-          f"constant per-step σ_xy = {float(jnp.sqrt(jnp.trace(const.cov[-1][:2, :2]))):.3f} m")
+    s_prop = float(jnp.sqrt(jnp.trace(prop.cov[-1][:2, :2])))
+    s_const = float(jnp.sqrt(jnp.trace(const.cov[-1][:2, :2])))
+    print(f"{hz:4d} Hz: σ_xy {s_prop:.3f} m (noise ∝ motion), {s_const:.3f} m (constant per step)")
 ratio = float(jnp.trace(results[100][0].cov[-1]) / jnp.trace(results[10][0].cov[-1]))
 print(f"trace ratio 100 Hz / 10 Hz (motion-proportional): {ratio:.3f}")
 assert 0.8 < ratio < 1.25
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(11, 5))
-for ax, (name, idx) in zip(axes, (("noise ∝ motion (velocity_noise_cov)", 0), ("constant per-step Q", 1))):
+for ax, (name, idx) in zip(
+    axes, (("noise ∝ motion (velocity_noise_cov)", 0), ("constant per-step Q", 1))
+):
     for hz, color in ((10, "C0"), (100, "C3")):
         b = results[hz][idx]
         m, P = np.asarray(b.mean), np.asarray(b.cov)

@@ -35,7 +35,9 @@ def datasets() -> pathlib.Path:
     """Path of the shared datasets; skips the test (with the reason) when JAXSLAM_DATA is unset."""
     d = data_dir()
     if d is None:
-        pytest.skip("JAXSLAM_DATA is not set (point it at shared/datasets to run data-backed tests)")
+        pytest.skip(
+            "JAXSLAM_DATA is not set (point it at shared/datasets to run data-backed tests)"
+        )
     if not d.is_dir():
         pytest.fail(f"JAXSLAM_DATA={d} is not a directory")
     return d

@@ -59,7 +59,9 @@ def test_simulate_writes_a_file_gtsam_reads(tmp_path, capsys):
     truth = io.read_tum(out / "truth.tum")
     import dataclasses
 
-    run = sim.simulate(dataclasses.replace(sim.default_landmark_config(), num_steps=30), key=jr.key(0))
+    run = sim.simulate(
+        dataclasses.replace(sim.default_landmark_config(), num_steps=30), key=jr.key(0)
+    )
     np.testing.assert_allclose(truth.pose, np.asarray(run.poses), atol=1e-9)
     ours = io.read_load2d(out / "run.txt")
     # the file's odometry chains to the same initial guess as composing the noisy increments
@@ -129,11 +131,26 @@ def test_console_entry_point_json_is_last_stdout_line(tmp_path):
     """The installed entry point (as `python -m jaxslam`) keeps stdout parseable."""
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     p = subprocess.run(
-        [sys.executable, "-m", "jaxslam", "simulate", "--out", str(tmp_path / "s"), "--steps", "5", "--json"],
-        capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "jaxslam",
+            "simulate",
+            "--out",
+            str(tmp_path / "s"),
+            "--steps",
+            "5",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert p.returncode == 0, p.stderr
     assert last_json(p.stdout)["odometry_edges"] == 5
     assert "simulate:" in p.stderr
-    help_ = subprocess.run([sys.executable, "-m", "jaxslam", "--help"], capture_output=True, text=True, timeout=120)
+    help_ = subprocess.run(
+        [sys.executable, "-m", "jaxslam", "--help"], capture_output=True, text=True, timeout=120
+    )
     assert help_.returncode == 0 and "demo" in help_.stdout and "inspect" in help_.stdout

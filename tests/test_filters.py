@@ -29,7 +29,9 @@ def test_predict_matches_hand_derived_distance_turn():
     out = filters.predict(models.distance_turn_motion, b, u, Q)
     A = np.array([[1, 0, -ud * np.sin(th)], [0, 1, ud * np.cos(th)], [0, 0, 1]])
     W = np.array([[np.cos(th), -ud * np.sin(th)], [np.sin(th), ud * np.cos(th)], [0, 1]])
-    np.testing.assert_allclose(out.cov, A @ np.asarray(P) @ A.T + W @ np.asarray(Q) @ W.T, atol=1e-12)
+    np.testing.assert_allclose(
+        out.cov, A @ np.asarray(P) @ A.T + W @ np.asarray(Q) @ W.T, atol=1e-12
+    )
     np.testing.assert_allclose(out.mean, [1.0 + ud * np.cos(th), -2.0 + ud * np.sin(th), th + 0.2])
 
 

@@ -7,7 +7,9 @@ import sys
 
 import pytest
 
-NOTEBOOKS = sorted((pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("[0-9][0-9]_*.py"))
+NOTEBOOKS = sorted(
+    (pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("[0-9][0-9]_*.py")
+)
 
 
 def test_there_are_notebooks():
@@ -18,8 +20,14 @@ def test_there_are_notebooks():
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs_in_smoke_mode(path, tmp_path):
     env = dict(os.environ, JAXSLAM_SMOKE="1", JAXSLAM_NOTEBOOK_OUT=str(tmp_path), MPLBACKEND="Agg")
-    p = subprocess.run([sys.executable, str(path)], cwd=tmp_path, env=env, capture_output=True,
-                       text=True, timeout=600)
+    p = subprocess.run(
+        [sys.executable, str(path)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-4000:]
     pngs = list(tmp_path.glob("*.png"))
     assert pngs and all(f.stat().st_size > 0 for f in pngs), "a notebook must end with a figure"

@@ -82,7 +82,9 @@ def _progress(items, total, desc, stream, quiet):
             if pct != last_pct or i == total:
                 filled = pct // 4
                 rate = i / max(time.perf_counter() - start, 1e-9)
-                stream.write(f"\r{desc} [{'#' * filled}{'.' * (25 - filled)}] {i}/{total} {rate:.1f}/s")
+                stream.write(
+                    f"\r{desc} [{'#' * filled}{'.' * (25 - filled)}] {i}/{total} {rate:.1f}/s"
+                )
                 stream.flush()
         elif pct // 25 != last_pct // 25 or i == total:
             stream.write(f"{desc} {i}/{total} ({pct}%)\n")

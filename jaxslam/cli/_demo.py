@@ -52,31 +52,46 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     ate = metrics.ate(jnp.asarray(est), jnp.asarray(poses), align=False)
     err = np.linalg.norm(est[:, :2] - poses[:, :2], axis=1)
     sigma_xy = np.sqrt(np.trace(cov[:, :2, :2], axis1=1, axis2=2))
-    nees = np.asarray(jax.vmap(lambda x, m, P: metrics.nees(x, m, P))(
-        jnp.asarray(poses[1:]), jnp.asarray(est[1:]), jnp.asarray(cov[1:])))
+    nees = np.asarray(
+        jax.vmap(lambda x, m, P: metrics.nees(x, m, P))(
+            jnp.asarray(poses[1:]), jnp.asarray(est[1:]), jnp.asarray(cov[1:])
+        )
+    )
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    # figure 1: trajectory vs truth, 2-sigma ellipses, landmarks and what dead reckoning makes of them
+    # figure 1: trajectory vs truth, 2σ ellipses, landmarks, and sightings placed by dead reckoning
     fig, ax = plt.subplots(figsize=(7, 7))
     valid = np.asarray(run.valid)
     t_idx, s_idx = np.nonzero(valid)
-    seen_from_dr = np.asarray(jax.vmap(models.inverse_range_bearing)(
-        jnp.asarray(est[t_idx + 1]), jnp.asarray(np.asarray(run.z)[t_idx, s_idx])))
-    ax.scatter(seen_from_dr[:, 0], seen_from_dr[:, 1], s=3, color="C1", alpha=0.25,
-               label="sightings placed from dead reckoning")
+    seen_from_dr = np.asarray(
+        jax.vmap(models.inverse_range_bearing)(
+            jnp.asarray(est[t_idx + 1]), jnp.asarray(np.asarray(run.z)[t_idx, s_idx])
+        )
+    )
+    ax.scatter(
+        seen_from_dr[:, 0],
+        seen_from_dr[:, 1],
+        s=3,
+        color="C1",
+        alpha=0.25,
+        label="sightings placed from dead reckoning",
+    )
     lm = np.asarray(run.landmarks)
     ax.scatter(lm[:, 0], lm[:, 1], s=40, facecolors="none", edgecolors="k", label="true landmarks")
     plot.trajectories(est, poses, ax=ax, labels=("dead reckoning", "truth"))
     step = max(1, len(est) // 15)
     for k in range(step, len(est), step):
-        plot.covariance_ellipse(est[k, :2], cov[k, :2, :2], n_sigma=2.0, ax=ax,
-                                edgecolor="C0", alpha=0.6)
-    ax.set_title(f"dead reckoning, {config.num_steps} steps: ATE (unaligned) "
-                 f"{float(ate.translation_rmse):.2f} m; 2σ ellipses")
+        plot.covariance_ellipse(
+            est[k, :2], cov[k, :2, :2], n_sigma=2.0, ax=ax, edgecolor="C0", alpha=0.6
+        )
+    ax.set_title(
+        f"dead reckoning, {config.num_steps} steps: ATE (unaligned) "
+        f"{float(ate.translation_rmse):.2f} m; 2σ ellipses"
+    )
     ax.legend(loc="upper left", fontsize=8)
     f1 = plot.save(fig, ctx.path("dead_reckoning.png"))
 

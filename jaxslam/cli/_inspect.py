@@ -19,9 +19,13 @@ FORMATS = ("g2o", "g2o3d", "toro", "load2d", "carmen", "mrclam", "tum", "relatio
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--format", choices=FORMATS, default=None,
-                   help="input format (default: from the name: directory = mrclam, .g2o, .graph = "
-                        "toro, .txt = load2d, .log/.clf[.gz] = carmen, .tum, .relations, .mat = bailey)")
+    p.add_argument(
+        "--format",
+        choices=FORMATS,
+        default=None,
+        help="input format (default: from the name: directory = mrclam, .g2o, .graph = "
+        "toro, .txt = load2d, .log/.clf[.gz] = carmen, .tum, .relations, .mat = bailey)",
+    )
     p.add_argument("--robot", type=int, default=1, help="MRCLAM robot number (default 1)")
     p.add_argument("--plot", action="store_true", help="also write input.png")
 
@@ -48,11 +52,20 @@ def detect_format(path: pathlib.Path) -> str:
         name = name[:-3]
     if name.endswith(".g2o"):
         return "g2o3d" if _is_3d_g2o(path) else "g2o"
-    for suffix, fmt in ((".graph", "toro"), (".txt", "load2d"), (".log", "carmen"), (".clf", "carmen"),
-                        (".tum", "tum"), (".relations", "relations"), (".mat", "bailey")):
+    for suffix, fmt in (
+        (".graph", "toro"),
+        (".txt", "load2d"),
+        (".log", "carmen"),
+        (".clf", "carmen"),
+        (".tum", "tum"),
+        (".relations", "relations"),
+        (".mat", "bailey"),
+    ):
         if name.endswith(suffix):
             return fmt
-    raise UsageError(f"{path}: cannot tell the format from the name; pass --format ({', '.join(FORMATS)})")
+    raise UsageError(
+        f"{path}: cannot tell the format from the name; pass --format ({', '.join(FORMATS)})"
+    )
 
 
 def _extent(xy) -> list[float]:
@@ -61,7 +74,12 @@ def _extent(xy) -> list[float]:
     xy = np.asarray(xy)
     if xy.size == 0:
         return []
-    return [float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max())]
+    return [
+        float(xy[:, 0].min()),
+        float(xy[:, 0].max()),
+        float(xy[:, 1].min()),
+        float(xy[:, 1].max()),
+    ]
 
 
 def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
@@ -79,10 +97,16 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         reader = {"g2o": io.read_g2o, "toro": io.read_toro, "load2d": io.read_load2d}[fmt]
         g = reader(path)
         odo = g.is_odometry
-        summary.update(poses=g.num_poses, edges=g.num_edges, odometry_edges=int(odo.sum()),
-                       loop_closures=int((~odo).sum()), landmarks=g.num_landmarks,
-                       landmark_measurements=g.num_obs, has_vertices=bool(g.has_vertices),
-                       extent=_extent(g.poses[:, :2]))
+        summary.update(
+            poses=g.num_poses,
+            edges=g.num_edges,
+            odometry_edges=int(odo.sum()),
+            loop_closures=int((~odo).sum()),
+            landmarks=g.num_landmarks,
+            landmark_measurements=g.num_obs,
+            has_vertices=bool(g.has_vertices),
+            extent=_extent(g.poses[:, :2]),
+        )
 
         def draw(ax, g=g):
             from .. import plot
@@ -92,17 +116,24 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
                 ax.scatter(g.landmarks[:, 0], g.landmarks[:, 1], s=8, c="C2", label="landmarks")
     elif fmt == "g2o3d":
         g = io.read_g2o_3d(path)
-        summary.update(poses=int(g.poses.shape[0]), edges=int(g.z.shape[0]),
-                       odometry_edges=int(g.is_odometry.sum()), loop_closures=int((~g.is_odometry).sum()))
+        summary.update(
+            poses=int(g.poses.shape[0]),
+            edges=int(g.z.shape[0]),
+            odometry_edges=int(g.is_odometry.sum()),
+            loop_closures=int((~g.is_odometry).sum()),
+        )
     elif fmt == "carmen":
         log = io.read_carmen(path)
         scans = log.front if log.front.ranges.shape[0] else log.robot_laser
-        summary.update(laser_scans=int(scans.ranges.shape[0]),
-                       beams=int(scans.ranges.shape[1]) if scans.ranges.size else 0,
-                       rear_scans=int(log.rear.ranges.shape[0]),
-                       robot_laser_scans=int(log.robot_laser.ranges.shape[0]),
-                       odometry=int(log.odometry.pose.shape[0]), params=len(log.params),
-                       extent=_extent(scans.pose[:, :2]) if scans.ranges.size else [])
+        summary.update(
+            laser_scans=int(scans.ranges.shape[0]),
+            beams=int(scans.ranges.shape[1]) if scans.ranges.size else 0,
+            rear_scans=int(log.rear.ranges.shape[0]),
+            robot_laser_scans=int(log.robot_laser.ranges.shape[0]),
+            odometry=int(log.odometry.pose.shape[0]),
+            params=len(log.params),
+            extent=_extent(scans.pose[:, :2]) if scans.ranges.size else [],
+        )
 
         def draw(ax, scans=scans, odom=log.odometry):
             from .. import plot
@@ -113,12 +144,15 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
                 plot.trajectories(scans.pose, ax=ax, labels=("laser pose", ""))
     elif fmt == "mrclam":
         d = io.read_mrclam(path, robot=args.robot)
-        summary.update(robot=d.robot, odometry=int(d.odometry.shape[0]),
-                       measurements=int(d.measurement.shape[0]),
-                       robot_sightings=int(d.robot_sighting.shape[0]),
-                       landmarks=int(d.landmark.shape[0]),
-                       duration_s=float(d.odometry_time[-1] - d.odometry_time[0]),
-                       has_groundtruth=d.groundtruth is not None)
+        summary.update(
+            robot=d.robot,
+            odometry=int(d.odometry.shape[0]),
+            measurements=int(d.measurement.shape[0]),
+            robot_sightings=int(d.robot_sighting.shape[0]),
+            landmarks=int(d.landmark.shape[0]),
+            duration_s=float(d.odometry_time[-1] - d.odometry_time[0]),
+            has_groundtruth=d.groundtruth is not None,
+        )
 
         def draw(ax, d=d):
             ax.scatter(d.landmark[:, 0], d.landmark[:, 1], c="k", s=20, label="landmarks (truth)")
@@ -139,8 +173,11 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         summary.update(relations=int(r.pose.shape[0]))
     elif fmt == "bailey":
         m = io.read_bailey_map(path)
-        summary.update(landmarks=int(m.landmarks.shape[0]), waypoints=int(m.waypoints.shape[0]),
-                       extent=_extent(np.concatenate([m.landmarks, m.waypoints])))
+        summary.update(
+            landmarks=int(m.landmarks.shape[0]),
+            waypoints=int(m.waypoints.shape[0]),
+            extent=_extent(np.concatenate([m.landmarks, m.waypoints])),
+        )
 
         def draw(ax, m=m):
             ax.scatter(m.landmarks[:, 0], m.landmarks[:, 1], c="k", s=12, label="landmarks")
@@ -148,7 +185,9 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     else:  # pragma: no cover - argparse restricts the choices
         raise UsageError(f"unknown format {fmt}")
 
-    ctx.path("summary.json").write_text(json.dumps(to_jsonable(summary), indent=2, sort_keys=True) + "\n")
+    ctx.path("summary.json").write_text(
+        json.dumps(to_jsonable(summary), indent=2, sort_keys=True) + "\n"
+    )
     if args.plot:
         if draw is None:
             ctx.log(f"inspect: no plot for format {fmt}")
@@ -171,7 +210,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
 
 COMMAND = Command(
     name="inspect",
-    help="read a dataset file with jaxslam's readers and summarise it (summary.json, --plot: input.png)",
+    help="read a dataset file with jaxslam's readers and summarise it "
+    "(summary.json, --plot: input.png)",
     add_arguments=_add_arguments,
     run=_run,
 )

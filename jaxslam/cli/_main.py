@@ -33,10 +33,18 @@ def build_parser(commands: list[Command] | None = None) -> argparse.ArgumentPars
         if cmd.takes_input:
             p.add_argument("input", metavar="INPUT", help="input file or dataset directory")
         cmd.add_arguments(p)
-        p.add_argument("--out", required=True, type=pathlib.Path, metavar="DIR",
-                       help="output directory (created; files inside have fixed names)")
-        p.add_argument("--json", action="store_true",
-                       help="print the result as one JSON object on the last stdout line")
+        p.add_argument(
+            "--out",
+            required=True,
+            type=pathlib.Path,
+            metavar="DIR",
+            help="output directory (created; files inside have fixed names)",
+        )
+        p.add_argument(
+            "--json",
+            action="store_true",
+            help="print the result as one JSON object on the last stdout line",
+        )
         p.add_argument("--quiet", action="store_true", help="no progress or log lines on stderr")
         p.set_defaults(_command=cmd)
     return parser

@@ -10,8 +10,12 @@ from ._common import UsageError
 
 def add_scenario_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the simulation (default 0)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="number of time steps (default: the scenario's 150, about one lap)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="number of time steps (default: the scenario's 150, about one lap)",
+    )
 
 
 def scenario_config(args: argparse.Namespace):

@@ -46,7 +46,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
 
 COMMAND = Command(
     name="simulate",
-    help="write a simulated landmark run (gtsam load2D run.txt, truth.tum, landmarks.csv) into --out",
+    help="write a simulated landmark run (gtsam load2D run.txt, truth.tum, landmarks.csv) "
+    "into --out",
     add_arguments=_add_arguments,
     run=_run,
     takes_input=False,
