@@ -31,6 +31,10 @@ def test_demo_writes_figures_and_json(tmp_path, capsys):
         assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "demo:" in cap.err  # progress/log lines on stderr, not stdout
     assert {"seconds", "compile_seconds"} <= set(res)
+    assert len(res["figures"]) == 3
+    # the EKF on the known map must beat dead reckoning, and smoothing must not hurt
+    assert res["ate_ekf_localization_m"] < res["ate_dead_reckoning_m"]
+    assert res["ate_rts_smoothed_m"] <= res["ate_ekf_localization_m"] * 1.05
 
     # independent recomputation of the dead-reckoning end error with numpy chaining
     import dataclasses

@@ -37,15 +37,24 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         b0 = filters.Gaussian(mean=run.poses[0], cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8])))
         Q = jnp.broadcast_to(run.odometry_cov, (run.odometry.shape[0], 3, 3))
         dr = filters.dead_reckon(models.odometry_motion, b0, run.odometry, Q)
-        return run, dr
+        # EKF localization on the known landmark map (known ids), then the RTS smoother
+        loc = filters.localize(
+            models.odometry_motion, b0, run.odometry, run.odometry_cov,
+            run.z, run.ids, run.valid, run.landmarks, run.R,
+        )  # fmt: skip
+        smoothed = filters.smooth_localization(models.odometry_motion, loc, run.odometry, Q)
+        return run, dr, loc.filtered, smoothed
 
-    ctx.log(f"demo: simulating {config.num_steps} steps (seed {args.seed}) and dead reckoning")
+    ctx.log(
+        f"demo: simulating {config.num_steps} steps (seed {args.seed}); dead reckoning, "
+        "EKF localization, RTS smoothing"
+    )
     key = jr.key(args.seed)
     t0 = time.perf_counter()
-    jax.block_until_ready(pipeline.lower(key).compile())
+    compiled = pipeline.lower(key).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    run, dr = jax.block_until_ready(pipeline(key))
+    run, dr, ekf, rts = jax.block_until_ready(compiled(key))
     seconds = time.perf_counter() - t0
 
     poses, est, cov = np.asarray(run.poses), np.asarray(dr.mean), np.asarray(dr.cov)
@@ -110,7 +119,35 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     a2.legend(fontsize=8)
     fig.suptitle("dead reckoning: covariance grows with the distance driven")
     f2 = plot.save(fig, ctx.path("uncertainty.png"))
-    ctx.log(f"demo: wrote {f1} and {f2}")
+
+    # figure 3: EKF localization on the known map and the RTS smoother
+    m_ekf, P_ekf, m_rts = np.asarray(ekf.mean), np.asarray(ekf.cov), np.asarray(rts.mean)
+    ate_ekf = float(
+        metrics.ate(jnp.asarray(m_ekf), jnp.asarray(poses), align=False).translation_rmse
+    )
+    ate_rts = float(
+        metrics.ate(jnp.asarray(m_rts), jnp.asarray(poses), align=False).translation_rmse
+    )
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.scatter(lm[:, 0], lm[:, 1], s=40, marker="s", facecolors="none", edgecolors="k",
+               label="known landmarks")  # fmt: skip
+    ax.plot(poses[:, 0], poses[:, 1], "-", color="0.35", lw=1.5, label="truth")
+    ax.plot(est[:, 0], est[:, 1], ":", color="C1", lw=1, label="dead reckoning")
+    ax.plot(m_ekf[:, 0], m_ekf[:, 1], "-", color="C0", lw=1, label=f"EKF ({ate_ekf:.3f} m)")
+    ax.plot(
+        m_rts[:, 0], m_rts[:, 1], "-", color="C2", lw=1, label=f"RTS smoothed ({ate_rts:.3f} m)"
+    )
+    for k in range(step, len(m_ekf), step):
+        plot.covariance_ellipse(m_ekf[k, :2], 10.0 * P_ekf[k, :2, :2], n_sigma=2.0,
+                                ax=ax, edgecolor="C0", alpha=0.6)  # fmt: skip
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("EKF localization (range-bearing, known map); RMSE in legend;\n"
+                 "ellipses: 2σ of 10·Σ (magnified to be visible)")  # fmt: skip
+    ax.legend(loc="upper left", fontsize=8)
+    f3 = plot.save(fig, ctx.path("ekf_localization.png"))
+    ctx.log(f"demo: wrote {f1}, {f2} and {f3}")
 
     inside = float(np.mean((nees >= float(band.lower)) & (nees <= float(band.upper))))
     return {
@@ -120,7 +157,9 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "final_position_error_m": float(err[-1]),
         "final_sigma_xy_m": float(sigma_xy[-1]),
         "nees_fraction_inside_95": inside,
-        "figures": [f1.name, f2.name],
+        "ate_ekf_localization_m": ate_ekf,
+        "ate_rts_smoothed_m": ate_rts,
+        "figures": [f1.name, f2.name, f3.name],
         "seconds": seconds,
         "compile_seconds": compile_s,
     }
