@@ -1,0 +1,127 @@
+"""``jaxslam montecarlo``: N seeded runs of the built-in scenario through an estimator in one
+batched call (vmap per chunk, sharded over all devices), with NEES/NIS consistency against the χ²
+bands. Writes ``summary.json``, ``nees.png`` and ``errors.png``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+from ._common import Command, Context, UsageError, to_jsonable
+from ._scenario import add_scenario_arguments, scenario_config
+
+ESTIMATORS = ("localization",)
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--estimator", choices=ESTIMATORS, default="localization",
+                   help="estimator to evaluate (EKF localization on the known map)")  # fmt: skip
+    p.add_argument("--runs", type=int, default=1000, help="number of seeded runs (default 1000)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="runs per vmap chunk (bounds memory; default: min(runs, 500))")  # fmt: skip
+    p.add_argument("--motion", choices=("odometry", "velocity"), default="odometry",
+                   help="motion model the filter uses (default: odometry increments)")  # fmt: skip
+    p.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
+    add_scenario_arguments(p)
+
+
+def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
+    if args.runs < 1:
+        raise UsageError(f"--runs must be >= 1, got {args.runs}")
+    if args.chunk is not None and args.chunk < 1:
+        raise UsageError(f"--chunk must be >= 1, got {args.chunk}")
+    import jax
+
+    if args.float32:
+        jax.config.update("jax_enable_x64", False)
+    import jax.numpy as jnp
+    import jax.random as jr
+    import numpy as np
+
+    from .. import montecarlo, plot, sim
+
+    base = scenario_config(args)
+    dtype = jnp.float32 if args.float32 else jnp.float64
+    config = sim.default_landmark_config(dtype=dtype)
+    import dataclasses
+
+    config = dataclasses.replace(config, num_steps=base.num_steps)
+    chunk = args.chunk if args.chunk is not None else min(args.runs, 500)
+    fn = montecarlo.batch_fn(
+        lambda k: montecarlo.localization_run(config, k, motion=args.motion), chunk_size=chunk
+    )
+    keys = jr.split(jr.key(args.seed), args.runs)
+    ctx.log(
+        f"montecarlo: {args.runs} runs x {config.num_steps} steps of {args.estimator} "
+        f"({'float32' if args.float32 else 'float64'}, chunks of {chunk}, "
+        f"{len(jax.devices())} device(s))"
+    )
+    t0 = time.perf_counter()
+    compiled = fn.lower(keys).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    stats = jax.block_until_ready(compiled(keys))
+    seconds = time.perf_counter() - t0
+    s = montecarlo.summarize(stats)
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = np.arange(1, config.num_steps + 1)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    a1.plot(steps, np.asarray(s.nees_mean), label=f"average pose NEES ({args.runs} runs)")
+    a1.axhline(float(s.nees_band.lower), color="0.4", ls=":", label="95 % χ² band")
+    a1.axhline(float(s.nees_band.upper), color="0.4", ls=":")
+    a1.axhline(3.0, color="0.7", lw=0.8)
+    a1.legend(fontsize=8)
+    a2.plot(steps, np.asarray(s.nis_mean), label="average NIS per update (expected 2)")
+    a2.axhline(2.0, color="0.7", lw=0.8)
+    a2.set_xlabel("step")
+    a2.legend(fontsize=8)
+    fig.suptitle(
+        f"{args.estimator}: {float(s.nees_steps_in_band):.0%} of steps inside the band, "
+        f"{int(s.num_failures)} failures"
+    )
+    f1 = plot.save(fig, ctx.path("nees.png"))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.hist(np.asarray(stats.position_rmse), bins=40)
+    ax.set_xlabel("position RMSE per run [m]")
+    ax.set_ylabel("runs")
+    f2 = plot.save(fig, ctx.path("errors.png"))
+
+    result = {
+        "estimator": args.estimator,
+        "runs": int(args.runs),
+        "steps": int(config.num_steps),
+        "dtype": "float32" if args.float32 else "float64",
+        "devices": len(jax.devices()),
+        "chunk": int(chunk),
+        "seconds": seconds,
+        "compile_seconds": compile_s,
+        "run_steps_per_second": args.runs * config.num_steps / seconds,
+        "nees_mean": float(np.mean(np.asarray(s.nees_mean))),
+        "nees_in_band_fraction": float(s.nees_in_band_fraction),
+        "nees_steps_in_band_fraction": float(s.nees_steps_in_band),
+        "nis_mean": float(np.mean(np.asarray(s.nis_mean))),
+        "position_rmse_mean_m": float(np.mean(np.asarray(stats.position_rmse))),
+        "failures": int(s.num_failures),
+        "figures": [f1.name, f2.name],
+    }
+    ctx.path("summary.json").write_text(
+        json.dumps(to_jsonable(result), indent=2, sort_keys=True) + "\n"
+    )
+    return result
+
+
+COMMAND = Command(
+    name="montecarlo",
+    help="N seeded runs of the built-in scenario in one batched call; NEES/NIS consistency "
+    "(summary.json, nees.png, errors.png)",
+    add_arguments=_add_arguments,
+    run=_run,
+    takes_input=False,
+)

@@ -1,0 +1,13 @@
+"""Batched Monte Carlo evaluation: thousands of seeded runs in one vmap, chunked, and sharded over
+devices with ``jax.sharding``."""
+
+from ._evaluate import (
+    RunStats as RunStats,
+    Summary as Summary,
+    batch_fn as batch_fn,
+    localization_run as localization_run,
+    run_batch as run_batch,
+    summarize as summarize,
+)
+
+__all__ = ["RunStats", "Summary", "batch_fn", "localization_run", "run_batch", "summarize"]

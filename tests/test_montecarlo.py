@@ -1,0 +1,141 @@
+"""Batched Monte Carlo: chunking and sharding do not change results; χ² consistency is detected."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+
+from jaxslam import montecarlo as mc, sim
+
+CFG = dataclasses.replace(sim.default_landmark_config(), num_steps=30)
+
+
+def run_fn(k):
+    return mc.localization_run(CFG, k)
+
+
+@jax.jit
+def batch(keys, scale, divergence):
+    """One compiled batch for every tuning below (the noise scales are traced, not static)."""
+
+    def one(k):
+        return mc.localization_run(CFG, k, q_scale=scale, r_scale=scale, divergence_nees=divergence)
+
+    return jax.vmap(one)(keys)
+
+
+KEYS40 = jr.split(jr.key(11), 40)
+
+
+def test_chunked_equals_all_at_once_equals_single_runs():
+    keys = KEYS40[:7]
+    full = batch(KEYS40, 1.0, 1e4)  # one vmap over all 40 runs (compiled once, shared)
+    a = jax.tree_util.tree_map(lambda x: x[:7], full)
+    b = mc.run_batch(run_fn, keys, chunk_size=3)  # 7 runs -> padded to 9, padding dropped
+    assert a.nees.shape == b.nees.shape == (7, 30)
+    np.testing.assert_allclose(b.nees, a.nees, rtol=1e-10)
+    one = jax.jit(run_fn)(keys[6])
+    np.testing.assert_allclose(a.nees[6], one.nees, rtol=1e-10)
+    np.testing.assert_allclose(a.position_rmse[6], one.position_rmse, rtol=1e-10)
+
+
+def test_consistent_filter_passes_chi2_checks():
+    s = mc.summarize(batch(KEYS40, 1.0, 1e4))
+    assert int(s.num_failures) == 0
+    # 40 runs x 30 steps; with a correctly tuned filter about 95 % of the per-step averages fall in
+    # the 95 % band (steps are correlated, so allow down to 80 %); the average NIS per update is 2.
+    assert float(s.nees_steps_in_band) >= 0.8
+    assert 0.85 <= float(s.nees_in_band_fraction) <= 1.0
+    assert abs(float(jnp.mean(s.nis_mean)) - 2.0) < 0.25
+    assert abs(float(jnp.mean(s.nees_mean)) - 3.0) < 0.6
+
+
+@pytest.mark.parametrize("scale", [0.25, 4.0])
+def test_mistuned_filter_fails_chi2_checks(scale):
+    s = mc.summarize(batch(KEYS40, scale, 1e4))
+    # over-confident (0.25) pushes the average NEES above the band, under-confident (4) below it
+    assert float(s.nees_steps_in_band) < 0.5
+    if scale < 1:
+        side = s.nees_mean > s.nees_band.upper
+    else:
+        side = s.nees_mean < s.nees_band.lower
+    assert float(jnp.mean(side)) > 0.5
+
+
+def test_divergence_is_flagged_and_excluded():
+    # absurdly over-confident: NEES explodes past the divergence threshold
+    stats = batch(KEYS40, 1e-8, 1e3)
+    assert bool(jnp.all(stats.failed))
+    s = mc.summarize(stats)
+    assert int(s.num_failures) == 40
+    assert bool(jnp.all(jnp.isfinite(s.nees_mean)))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="chunk_size"):
+        mc.batch_fn(run_fn, chunk_size=0)
+    with pytest.raises(ValueError, match="num_devices"):
+        mc.batch_fn(run_fn, num_devices=len(jax.devices()) + 1)
+    with pytest.raises(ValueError, match="motion"):
+        mc.localization_run(CFG, jr.key(0), motion="teleport")
+
+
+SHARDED = textwrap.dedent(
+    """
+    import dataclasses, sys
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    import jax.random as jr, numpy as np
+    from jaxslam import montecarlo as mc, sim
+    assert len(jax.devices()) == 2, jax.devices()
+    cfg = dataclasses.replace(sim.default_landmark_config(), num_steps=20)
+    f = lambda k: mc.localization_run(cfg, k)
+    keys = jr.split(jr.key(5), 9)
+    one = mc.run_batch(f, keys, num_devices=1)
+    two = mc.run_batch(f, keys, chunk_size=2)
+    np.savez(sys.argv[1], one=np.asarray(one.nees), two=np.asarray(two.nees),
+             rmse1=np.asarray(one.position_rmse), rmse2=np.asarray(two.position_rmse))
+    """
+)
+
+
+@pytest.mark.slow
+def test_sharded_over_two_cpu_devices_equals_unsharded(tmp_path):
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
+    )
+    out = tmp_path / "res.npz"
+    p = subprocess.run([sys.executable, "-c", SHARDED, str(out)], env=env, capture_output=True,
+                       text=True, timeout=600)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    r = np.load(out)
+    assert r["one"].shape == (9, 20)
+    # equal up to floating-point reassociation between the two compiled programs
+    np.testing.assert_allclose(r["two"], r["one"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(r["rmse2"], r["rmse1"], rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_cli_montecarlo_float32(tmp_path):
+    p = subprocess.run(
+        [sys.executable, "-m", "jaxslam", "montecarlo", "--runs", "16", "--steps", "15",
+         "--chunk", "8", "--float32", "--out", str(tmp_path / "mc"), "--json"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    for key in ("runs", "steps", "seconds", "compile_seconds", "run_steps_per_second",
+                "nees_mean", "nees_in_band_fraction", "failures"):  # fmt: skip
+        assert key in res
+    assert res["runs"] == 16 and res["steps"] == 15 and res["dtype"] == "float32"
+    assert res["failures"] == 0 and 1.0 < res["nees_mean"] < 6.0
+    assert json.loads((tmp_path / "mc" / "summary.json").read_text())["runs"] == 16
+    assert (tmp_path / "mc" / "nees.png").stat().st_size > 0
