@@ -1,6 +1,6 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
-Sub-namespaces: ``geometry``, ``models``, ``filters``, ``sim``, ``io``, ``metrics``, ``plot``
+Sub-namespaces: ``geometry``, ``models``, ``filters``, ``montecarlo``, ``sim``, ``io``, ``metrics``, ``plot``
 (imported lazily,
 it pulls in matplotlib), ``cli``.
 
@@ -14,6 +14,7 @@ from . import (
     io as io,
     metrics as metrics,
     models as models,
+    montecarlo as montecarlo,
     sim as sim,
 )
 from ._config import enable_x64 as enable_x64
