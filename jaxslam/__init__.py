@@ -1,8 +1,7 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
-Sub-namespaces: ``geometry``, ``models``, ``filters``, ``montecarlo``, ``sim``, ``io``, ``metrics``, ``plot``
-(imported lazily,
-it pulls in matplotlib), ``cli``.
+Sub-namespaces: ``geometry``, ``models``, ``filters``, ``montecarlo``, ``sim``, ``io``,
+``metrics``, ``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
 
 float64: jaxslam never flips ``jax_enable_x64`` on import. Call :func:`enable_x64` (or set
 ``JAX_ENABLE_X64=1``) before creating arrays when you need double precision; the CLI does so.
