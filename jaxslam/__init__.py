@@ -1,6 +1,6 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
-Sub-namespaces: ``geometry``, ``models``, ``filters``, ``montecarlo``, ``sim``, ``io``,
+Sub-namespaces: ``geometry``, ``models``, ``filters``, ``fitting``, ``montecarlo``, ``sim``, ``io``,
 ``metrics``, ``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
 
 float64: jaxslam never flips ``jax_enable_x64`` on import. Call :func:`enable_x64` (or set
@@ -9,6 +9,7 @@ float64: jaxslam never flips ``jax_enable_x64`` on import. Call :func:`enable_x6
 
 from . import (
     filters as filters,
+    fitting as fitting,
     geometry as geometry,
     io as io,
     metrics as metrics,
