@@ -1,0 +1,611 @@
+"""Block-sparse normal equations of SE(2) pose graphs, and their linear solves.
+
+A pose graph with ``num_poses`` poses and edges ``(i_k, j_k)`` has a Gauss-Newton system
+``H δ = -g`` with ``H = Jᵀ J`` and ``g = Jᵀ r`` (``r`` the whitened residuals, ``J`` their
+Jacobian). ``H`` is made of 3x3 blocks: one diagonal block per pose and one off-diagonal block per
+unique unordered pair ``{i, j}`` of the edges. That *pattern* depends only on the edge indices, so
+it is computed once on the host (:class:`BlockPattern`, NumPy) and reused by every assembly,
+matvec and solve under ``jit``/``vmap``; only the block values are traced.
+
+Vectors (``g``, ``b``, ``x``, ``v``) have shape ``(num_poses, 3)``, one row per pose in the order
+``(x, y, θ)`` of the pose tangent.
+
+Solvers:
+- :func:`solve_pcg`: preconditioned conjugate gradient in JAX (``lax.while_loop``, block-Jacobi
+  preconditioner), jit/vmap/grad-able.
+- :func:`solve_direct`: a sparse LU (SciPy SuperLU with diagonal pivoting on the symmetric
+  matrix) on the host through ``jax.pure_callback``; the fill-reducing ordering and the
+  scalar CSC layout are computed once per pattern and reused, and the last factorisation is
+  reused by the adjoint solve of a gradient. SciPy is imported lazily (only this solver needs it).
+
+Both go through ``jax.lax.custom_linear_solve`` (symmetric), so derivatives are implicit: the
+tangent/adjoint of ``x = H⁻¹ b`` is another solve with the same ``H`` (``x̄ ↦ b̄ = H⁻¹ x̄``,
+``H̄ = -b̄ xᵀ``), never a differentiation of the iterations; forward and reverse mode both work.
+"""
+
+import hashlib
+import threading
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+# --------------------------------------------------------------------------------------------
+# The pattern (host, NumPy, static)
+# --------------------------------------------------------------------------------------------
+
+
+class BlockPattern:
+    """The fixed 3x3-block sparsity pattern of ``H = JᵀJ`` for edges ``(i, j)`` (host object).
+
+    Blocks: the ``num_poses`` diagonal blocks, and one off-diagonal block per unique unordered
+    pair ``{i, j}`` with ``i ≠ j`` (stored as the upper block ``(rows[p], cols[p])`` with
+    ``rows[p] < cols[p]``; the lower block is its transpose). Repeated edges share a block;
+    an edge with ``i == j`` only touches a diagonal block. Masked edges are in the pattern too
+    (the mask is a traced value; their blocks are then zero).
+
+    Build it once on the host per graph topology, ``BlockPattern(i, j, num_poses)``, and pass it
+    to :func:`normal_equations`. It is hashable by content (two patterns built from the same
+    ``(i, j, num_poses)`` are equal), so it is a static argument of ``jit``: a new pattern
+    recompiles, new values do not.
+
+    Attributes (read-only NumPy ``int32``):
+        num_poses, num_pairs, num_edges: sizes.
+        rows, cols: ``(num_pairs,)`` block coordinates, ``rows < cols``, sorted.
+        edge_i, edge_j: ``(num_edges,)`` the edges' pose indices, as given.
+        edge_pair: ``(num_edges,)`` the pair of each edge, ``num_pairs`` for an ``i == j`` edge.
+    """
+
+    def __init__(self, i: Int[ArrayLike, " num_edges"], j: Int[ArrayLike, " num_edges"], num_poses):
+        i = np.asarray(i)
+        j = np.asarray(j)
+        if isinstance(num_poses, bool) or not isinstance(num_poses, int | np.integer):
+            raise TypeError(f"num_poses must be an int, got {type(num_poses).__name__}")
+        num_poses = int(num_poses)
+        if num_poses < 1:
+            raise ValueError(f"num_poses must be >= 1, got {num_poses}")
+        for name, a in (("i", i), ("j", j)):
+            if a.ndim != 1:
+                raise ValueError(f"{name} must be a 1-D array of pose indices, got shape {a.shape}")
+            if a.size and not np.issubdtype(a.dtype, np.integer):
+                raise TypeError(f"{name} must hold integer pose indices, got dtype {a.dtype}")
+            if a.size and (a.min() < 0 or a.max() >= num_poses):
+                bad = int(np.flatnonzero((a < 0) | (a >= num_poses))[0])
+                raise ValueError(
+                    f"{name}[{bad}] = {int(a[bad])} is not a pose index in [0, {num_poses})"
+                )
+        if i.shape != j.shape:
+            raise ValueError(f"i and j must have the same shape, got {i.shape} and {j.shape}")
+        i = i.astype(np.int64)
+        j = j.astype(np.int64)
+        lo, hi = np.minimum(i, j), np.maximum(i, j)
+        off = lo != hi
+        keys = lo[off] * num_poses + hi[off]
+        uniq, inv = np.unique(keys, return_inverse=True)
+        num_pairs = int(uniq.size)
+        edge_pair = np.full(i.shape, num_pairs, dtype=np.int64)
+        edge_pair[off] = inv.reshape(-1)
+
+        def ro(a):
+            a = np.ascontiguousarray(a, dtype=np.int32)
+            a.setflags(write=False)
+            return a
+
+        self.num_poses = num_poses
+        self.num_pairs = num_pairs
+        self.num_edges = int(i.size)
+        self.rows = ro(uniq // num_poses)
+        self.cols = ro(uniq % num_poses)
+        self.edge_i = ro(i)
+        self.edge_j = ro(j)
+        self.edge_pair = ro(edge_pair)
+        h = hashlib.sha1()
+        h.update(np.int64(num_poses).tobytes())
+        h.update(self.edge_i.tobytes())
+        h.update(self.edge_j.tobytes())
+        self._digest = h.hexdigest()
+        self._host: _HostDirect | None = None
+        self._lock = threading.Lock()
+
+    def __hash__(self) -> int:
+        return hash(self._digest)
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, BlockPattern) and other._digest == self._digest
+
+    def __repr__(self) -> str:
+        return (
+            f"BlockPattern(num_poses={self.num_poses}, num_edges={self.num_edges}, "
+            f"num_pairs={self.num_pairs})"
+        )
+
+    @property
+    def nnz(self) -> int:
+        """Scalar non-zeros of the full symmetric ``H``: ``9 (num_poses + 2 num_pairs)``."""
+        return 9 * (self.num_poses + 2 * self.num_pairs)
+
+    def host_direct(self) -> "_HostDirect":
+        """The host direct-solver state of this pattern (ordering, CSC layout), built once."""
+        with self._lock:
+            if self._host is None:
+                self._host = _HostDirect(self)
+            return self._host
+
+
+# --------------------------------------------------------------------------------------------
+# The matrix and its assembly
+# --------------------------------------------------------------------------------------------
+
+
+class BlockSparseMatrix(eqx.Module):
+    """A symmetric block-sparse ``(3 num_poses) x (3 num_poses)`` matrix on a :class:`BlockPattern`.
+
+    ``H[3a:3a+3, 3a:3a+3] = diag[a]``; ``H[3r:3r+3, 3c:3c+3] = off[p]`` and the ``(c, r)`` block is
+    ``off[p]ᵀ`` for ``(r, c) = (pattern.rows[p], pattern.cols[p])``; other blocks are zero. The
+    diagonal blocks must be symmetric for the solvers (assembly guarantees it).
+
+    ``pattern`` is static (part of the tree structure); ``diag`` and ``off`` are traced. Batch
+    problems sharing a pattern with ``jax.vmap`` over the arrays.
+    """
+
+    diag: Float[Array, "num_poses 3 3"]
+    off: Float[Array, "num_pairs 3 3"]
+    pattern: BlockPattern = eqx.field(static=True)
+
+    def todense(self) -> Float[Array, "n n"]:
+        """The dense ``(3 num_poses, 3 num_poses)`` matrix (small problems and tests only)."""
+        p = self.pattern
+        n = p.num_poses
+        dt = self.diag.dtype
+        H = jnp.zeros((n, n, 3, 3), dt)
+        a = np.arange(n)
+        H = H.at[a, a].set(self.diag)
+        H = H.at[p.rows, p.cols].add(self.off)
+        H = H.at[p.cols, p.rows].add(jnp.swapaxes(self.off, -1, -2))
+        return jnp.transpose(H, (0, 2, 1, 3)).reshape(3 * n, 3 * n)
+
+
+def _check_edges(pattern: BlockPattern, name: str, a, shape: tuple[int, ...]):
+    a = jnp.asarray(a)
+    if a.shape != shape:
+        raise ValueError(f"{name} must have shape {shape} for this pattern, got {a.shape}")
+    if not jnp.issubdtype(a.dtype, jnp.floating):
+        raise TypeError(f"{name} must be a floating-point array, got dtype {a.dtype}")
+    return a
+
+
+def normal_equations(
+    pattern: BlockPattern,
+    r: Float[ArrayLike, "num_edges 3"],
+    J_i: Float[ArrayLike, "num_edges 3 3"],
+    J_j: Float[ArrayLike, "num_edges 3 3"],
+    mask: Bool[ArrayLike, " num_edges"] | None = None,
+) -> tuple[BlockSparseMatrix, Float[Array, "num_poses 3"]]:
+    """Assemble ``H = JᵀJ`` (block-sparse) and ``g = Jᵀr`` of the edges' whitened residuals.
+
+    Edge ``k`` with residual ``r_k(x_i, x_j)`` and blocks ``J_i = ∂r_k/∂x_i``, ``J_j = ∂r_k/∂x_j``
+    (3x3, already whitened) adds ``J_iᵀJ_i`` to ``H_ii``, ``J_jᵀJ_j`` to ``H_jj``, ``J_iᵀJ_j`` to
+    ``H_ij`` (and its transpose to ``H_ji``), ``J_iᵀr`` to ``g_i`` and ``J_jᵀr`` to ``g_j``; an
+    edge with ``i == j`` adds ``(J_i + J_j)ᵀ(J_i + J_j)`` and ``(J_i + J_j)ᵀ r``. Sums over
+    edges use ``jax.ops.segment_sum`` on the pattern's static indices. A masked-out edge
+    (``mask[k] = False``) contributes nothing, whatever its values (even NaN). The Gauss-Newton
+    step is ``δ = -H⁻¹ g``; ``½‖r‖²`` has gradient ``g``.
+
+    Args:
+        pattern: the :class:`BlockPattern` of the edges (static: a new pattern recompiles).
+        r: ``(num_edges, 3)`` whitened residuals.
+        J_i, J_j: ``(num_edges, 3, 3)`` whitened Jacobian blocks w.r.t. the edges' first and
+            second pose (in the tangent coordinates the caller retracts with).
+        mask: ``(num_edges,)`` booleans, ``True`` for real edges; ``None`` means all.
+
+    Returns:
+        ``(H, g)``: a :class:`BlockSparseMatrix` and ``g`` of shape ``(num_poses, 3)``.
+
+    Example (problems sharing a pattern): ``jax.vmap(lambda r, a, b: normal_equations(pattern,
+    r, a, b))(rs, J_is, J_js)``.
+    """
+    E = pattern.num_edges
+    r = _check_edges(pattern, "r", r, (E, 3))
+    J_i = _check_edges(pattern, "J_i", J_i, (E, 3, 3))
+    J_j = _check_edges(pattern, "J_j", J_j, (E, 3, 3))
+    dt = jnp.result_type(r, J_i, J_j)
+    r, J_i, J_j = r.astype(dt), J_i.astype(dt), J_j.astype(dt)
+    if mask is None:
+        mask = jnp.ones((E,), bool)
+    mask = jnp.asarray(mask)
+    if mask.shape != (E,):
+        raise ValueError(f"mask must have shape ({E},) for this pattern, got {mask.shape}")
+    if mask.dtype != jnp.bool_:
+        raise TypeError(f"mask must be boolean, got dtype {mask.dtype}")
+    zero = jnp.zeros((), dt)
+    r = jnp.where(mask[:, None], r, zero)
+    J_i = jnp.where(mask[:, None, None], J_i, zero)
+    J_j = jnp.where(mask[:, None, None], J_j, zero)
+
+    N, P = pattern.num_poses, pattern.num_pairs
+    same = pattern.edge_i == pattern.edge_j  # static
+    flip = pattern.edge_i > pattern.edge_j  # static: the stored block is (j, i)
+    JtJ = lambda A, B: jnp.einsum("eki,ekj->eij", A, B)
+    Jtr = lambda A: jnp.einsum("eki,ek->ei", A, r)
+    # i == j edges: fold J_j into J_i and drop J_j, so that only a diagonal block is touched.
+    Ji = jnp.where(same[:, None, None], J_i + J_j, J_i)
+    Jj = jnp.where(same[:, None, None], zero, J_j)
+    diag_vals = jnp.concatenate([JtJ(Ji, Ji), JtJ(Jj, Jj)])
+    diag_ids = np.concatenate([pattern.edge_i, pattern.edge_j])
+    diag = jax.ops.segment_sum(diag_vals, diag_ids, num_segments=N)
+    Hij = JtJ(Ji, Jj)
+    Hup = jnp.where(flip[:, None, None], jnp.swapaxes(Hij, -1, -2), Hij)
+    off = jax.ops.segment_sum(Hup, pattern.edge_pair, num_segments=P + 1)[:P]
+    g = jax.ops.segment_sum(jnp.concatenate([Jtr(Ji), Jtr(Jj)]), diag_ids, num_segments=N)
+    return BlockSparseMatrix(diag=diag, off=off, pattern=pattern), g
+
+
+def damp(
+    H: BlockSparseMatrix,
+    lam: Float[ArrayLike, ""],
+    *,
+    mode: Literal["diag", "identity"] = "diag",
+) -> BlockSparseMatrix:
+    """Levenberg-Marquardt damping: ``H + λ diag(H)`` (``mode="diag"``, Marquardt's scaling by
+    the scalar diagonal) or ``H + λ I`` (``mode="identity"``, Levenberg). ``mode`` is static;
+    ``lam`` (≥ 0) is traced."""
+    if mode not in ("diag", "identity"):
+        raise ValueError(f"mode must be 'diag' or 'identity', got {mode!r}")
+    lam = jnp.asarray(lam, H.diag.dtype)
+    if lam.shape != ():
+        raise ValueError(f"lam must be a scalar, got shape {lam.shape}")
+    eye = jnp.eye(3, dtype=H.diag.dtype)
+    if mode == "diag":
+        d = jnp.diagonal(H.diag, axis1=-2, axis2=-1)  # (N, 3)
+        add = lam * (d[:, :, None] * eye[None, :, :])
+    else:
+        add = lam * jnp.broadcast_to(eye, H.diag.shape)
+    return eqx.tree_at(lambda m: m.diag, H, H.diag + add)
+
+
+def add_prior(
+    H: BlockSparseMatrix,
+    g: Float[ArrayLike, "num_poses 3"],
+    index: Int[ArrayLike, ""],
+    r: Float[ArrayLike, "3"],
+    J: Float[ArrayLike, "3 3"],
+) -> tuple[BlockSparseMatrix, Float[Array, "num_poses 3"]]:
+    """Add a unary (prior / gauge) factor on pose ``index``: ``H_kk += JᵀJ``, ``g_k += Jᵀr``.
+
+    ``r`` is the prior's whitened residual and ``J`` its whitened Jacobian w.r.t. pose ``index``;
+    e.g. fixing the gauge at the anchor with standard deviations ``σ``:
+    ``r = (x_k - anchor) / σ`` (or the Logmap error), ``J = diag(1/σ)``. ``index`` may be traced
+    (it is not checked under ``jit``; out of range raises outside of it).
+    """
+    g = jnp.asarray(g)
+    r = jnp.asarray(r)
+    J = jnp.asarray(J)
+    if g.shape != (H.pattern.num_poses, 3):
+        raise ValueError(f"g must have shape ({H.pattern.num_poses}, 3), got {g.shape}")
+    if r.shape != (3,):
+        raise ValueError(f"r must have shape (3,), got {r.shape}")
+    if J.shape != (3, 3):
+        raise ValueError(f"J must have shape (3, 3), got {J.shape}")
+    if isinstance(index, int | np.integer) and not 0 <= index < H.pattern.num_poses:
+        raise ValueError(f"index {index} is not a pose index in [0, {H.pattern.num_poses})")
+    dt = H.diag.dtype
+    J = J.astype(dt)
+    H = eqx.tree_at(lambda m: m.diag, H, H.diag.at[index].add(J.T @ J))
+    return H, g.astype(dt).at[index].add(J.T @ r.astype(dt))
+
+
+def matvec(H: BlockSparseMatrix, v: Float[ArrayLike, "num_poses 3"]) -> Float[Array, "num_poses 3"]:
+    """Matrix-free block-sparse product ``H v``:
+    ``(H v)_a = D_a v_a + Σ_{p: r_p = a} O_p v_{c_p} + Σ_{p: c_p = a} O_pᵀ v_{r_p}``
+    (two ``segment_sum`` over the pairs). No static arguments beyond the pattern."""
+    p = H.pattern
+    v = jnp.asarray(v)
+    if v.shape != (p.num_poses, 3):
+        raise ValueError(f"v must have shape ({p.num_poses}, 3), got {v.shape}")
+    v = v.astype(H.diag.dtype)
+    y = jnp.einsum("nij,nj->ni", H.diag, v)
+    up = jnp.einsum("pij,pj->pi", H.off, v[p.cols])
+    lo = jnp.einsum("pji,pj->pi", H.off, v[p.rows])
+    y = y + jax.ops.segment_sum(up, p.rows, num_segments=p.num_poses)
+    return y + jax.ops.segment_sum(lo, p.cols, num_segments=p.num_poses)
+
+
+def block_jacobi(H: BlockSparseMatrix) -> Float[Array, "num_poses 3 3"]:
+    """The block-Jacobi preconditioner: the inverses of the 3x3 diagonal blocks of ``H``.
+
+    A diagonal block that is not positive definite (e.g. a pose that no unmasked edge touches)
+    gets the identity instead, so the preconditioner is always finite and SPD."""
+    D = H.diag
+    eye = jnp.eye(3, dtype=D.dtype)
+    L = jnp.linalg.cholesky(D)
+    ok = jnp.all(jnp.isfinite(L), axis=(-2, -1)) & jnp.all(
+        jnp.diagonal(L, axis1=-2, axis2=-1) > 0, axis=-1
+    )
+    L = jnp.where(ok[:, None, None], L, eye)
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(eye, D.shape), lower=True)
+    Minv = jnp.swapaxes(Linv, -1, -2) @ Linv
+    return jnp.where(ok[:, None, None], Minv, eye)
+
+
+# --------------------------------------------------------------------------------------------
+# Solves
+# --------------------------------------------------------------------------------------------
+
+
+class SparseSolution(eqx.Module):
+    """Result of a sparse solve of ``H x = b`` (arrays only, so ``jax.jit`` can return it).
+
+    Fields:
+        x: ``(num_poses, 3)`` the solution (the last iterate when not converged; zeros when the
+            direct factorisation failed).
+        num_steps: CG iterations (0 for the direct solve).
+        residual_norm: ``‖H x - b‖₂``.
+        converged: ``True`` when the tolerance was met (CG) or the factorisation succeeded with a
+            small backward error (direct).
+    """
+
+    x: Float[Array, "num_poses 3"]
+    num_steps: Int[Array, ""]
+    residual_norm: Float[Array, ""]
+    converged: Bool[Array, ""]
+
+
+def _default_rtol(dtype) -> float:
+    return 1e-10 if jnp.finfo(dtype).bits >= 64 else 1e-5
+
+
+def _check_rhs(H: BlockSparseMatrix, b):
+    b = jnp.asarray(b)
+    if b.shape != (H.pattern.num_poses, 3):
+        raise ValueError(f"b must have shape ({H.pattern.num_poses}, 3), got {b.shape}")
+    if not jnp.issubdtype(b.dtype, jnp.floating):
+        raise TypeError(f"b must be floating-point, got dtype {b.dtype}")
+    return b.astype(H.diag.dtype)
+
+
+def _pcg(H: BlockSparseMatrix, Minv, b, rtol, atol, max_steps):
+    """Plain PCG iterations (not differentiated: wrapped by custom_linear_solve)."""
+    dt = b.dtype
+    A = lambda v: matvec(H, v)
+    M = lambda v: jnp.einsum("nij,nj->ni", Minv, v)
+    dot = lambda a, c: jnp.sum(a * c)
+    tol = jnp.maximum(jnp.asarray(atol, dt), jnp.asarray(rtol, dt) * jnp.linalg.norm(b))
+    x = jnp.zeros_like(b)
+    res = b
+    z = M(res)
+    init = (x, res, z, dot(res, z), jnp.zeros((), jnp.int32), jnp.array(False))
+
+    def cond(s):
+        _, res, _, _, k, broke = s
+        return (k < max_steps) & (jnp.linalg.norm(res) > tol) & ~broke
+
+    def body(s):
+        x, res, p, rz, k, _ = s
+        Ap = A(p)
+        pAp = dot(p, Ap)
+        broke = ~(pAp > 0)  # H not positive definite along p (or a NaN): stop, unconverged
+        alpha = rz / jnp.where(broke, jnp.ones_like(pAp), pAp)
+        alpha = jnp.where(broke, jnp.zeros_like(alpha), alpha)
+        x = x + alpha * p
+        res = res - alpha * Ap
+        z = M(res)
+        rz_new = dot(res, z)
+        beta = rz_new / jnp.where(rz > 0, rz, jnp.ones_like(rz))
+        return x, res, z + beta * p, rz_new, k + 1, broke
+
+    x, res, _, _, k, broke = jax.lax.while_loop(cond, body, init)
+    # the recurrence residual drifts from the true one; report the true one
+    true_res = jnp.linalg.norm(b - A(x))
+    converged = (true_res <= 10 * tol) & ~broke & jnp.all(jnp.isfinite(x))
+    return x, (k, true_res, converged)
+
+
+def solve_pcg(
+    H: BlockSparseMatrix,
+    b: Float[ArrayLike, "num_poses 3"],
+    *,
+    rtol: float | None = None,
+    atol: float = 0.0,
+    max_steps: int = 1000,
+) -> SparseSolution:
+    """Solve ``H x = b`` (``H`` SPD) by conjugate gradient with the block-Jacobi preconditioner.
+
+    Iterates from ``x = 0`` until ``‖b - H x‖ ≤ max(atol, rtol ‖b‖)`` or ``max_steps``
+    (``lax.while_loop``); ``rtol`` defaults to 1e-10 in float64 and 1e-5 in float32.
+    Differentiable in ``H`` and ``b`` (forward and reverse) by implicit differentiation through
+    ``jax.lax.custom_linear_solve``: the adjoint is a second PCG solve with ``H``, so gradients are
+    as accurate as the solves. Never raises on values: check ``converged``.
+
+    Static arguments: ``rtol``, ``atol``, ``max_steps`` and ``H.pattern``.
+
+    Example (a batch sharing a pattern): ``jax.vmap(solve_pcg)(H_batch, b_batch)``.
+    """
+    b = _check_rhs(H, b)
+    if rtol is None:
+        rtol = _default_rtol(b.dtype)
+    if not (isinstance(max_steps, int) and max_steps >= 1):
+        raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+    if not (rtol >= 0 and atol >= 0):
+        raise ValueError(f"rtol and atol must be >= 0, got rtol={rtol}, atol={atol}")
+    Minv = jax.lax.stop_gradient(block_jacobi(H))
+    Hs = jax.lax.stop_gradient(H)
+    x, (k, res, ok) = jax.lax.custom_linear_solve(
+        lambda v: matvec(H, v),
+        b,
+        lambda _, rhs: _pcg(Hs, Minv, rhs, rtol, atol, max_steps),
+        symmetric=True,
+        has_aux=True,
+    )
+    return SparseSolution(x=x, num_steps=k, residual_norm=res, converged=ok)
+
+
+class _HostDirect:
+    """Host state of the direct solver for one pattern: a fill-reducing ordering and the
+    scalar CSC layout of the permuted full symmetric matrix, computed once; the last LU."""
+
+    def __init__(self, pattern: BlockPattern):
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        self._sp, self._spla = sp, spla
+        N = pattern.num_poses
+        n = 3 * N
+        k3 = np.arange(3)
+        # scalar coordinates of every stored value, in concat(diag.ravel(), off.ravel()) order
+        bi = np.concatenate([np.arange(N), pattern.rows]).astype(np.int64)
+        bj = np.concatenate([np.arange(N), pattern.cols]).astype(np.int64)
+        row = (3 * bi[:, None, None] + k3[None, :, None]) + 0 * k3[None, None, :]
+        col = (3 * bj[:, None, None] + k3[None, None, :]) + 0 * k3[None, :, None]
+        row, col = row.reshape(-1), col.reshape(-1)
+        src = np.arange(row.size)
+        nd = 9 * N
+        # the lower blocks: transposes of the off-diagonal ones
+        row, col = np.concatenate([row, col[nd:]]), np.concatenate([col, row[nd:]])
+        src = np.concatenate([src, src[nd:]])
+        # fill-reducing ordering from the structure (minimum degree on AᵀA+... via SuperLU once)
+        S = sp.csc_matrix((np.ones(row.size), (row, col)), shape=(n, n))
+        S = S + sp.identity(n, format="csc") * float(n)  # diagonally dominant: pivots stay put
+        lu = spla.splu(
+            S.tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+        q = np.argsort(lu.perm_c)  # A_perm[a, b] = A[q[a], q[b]]
+        qinv = np.empty_like(q)
+        qinv[q] = np.arange(n)
+        prow, pcol = qinv[row], qinv[col]
+        order = np.lexsort((prow, pcol))  # CSC: by column, then row
+        self.src = src[order]
+        self.indices = prow[order].astype(np.int32)
+        self.indptr = np.searchsorted(pcol[order], np.arange(n + 1)).astype(np.int32)
+        self.q = q
+        self.n = n
+        self.fill = int(lu.L.nnz + lu.U.nnz)
+        self._last: tuple[np.ndarray, object] | None = None
+        self._lock = threading.Lock()
+
+    def factor(self, diag: np.ndarray, off: np.ndarray):
+        vals = np.concatenate([diag.reshape(-1), off.reshape(-1)]).astype(np.float64)
+        data = vals[self.src]
+        with self._lock:
+            if self._last is not None and np.array_equal(self._last[0], data):
+                return self._last[1], data
+        A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        try:
+            if not np.all(np.isfinite(data)):
+                raise RuntimeError("non-finite matrix")
+            lu = self._spla.splu(
+                A,
+                permc_spec="NATURAL",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError:
+            lu = None
+        with self._lock:
+            self._last = (data, lu)
+        return lu, data
+
+    def solve(self, diag, off, b):
+        diag = np.asarray(diag)
+        off = np.asarray(off)
+        b = np.asarray(b)
+        lu, data = self.factor(diag, off)
+        bf = b.reshape(-1).astype(np.float64)
+        if lu is None:
+            return np.zeros_like(b), np.inf, False
+        y = lu.solve(bf[self.q])
+        x = np.empty_like(y)
+        x[self.q] = y
+        A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        res = A @ y - bf[self.q]
+        rn = float(np.linalg.norm(res))
+        # normwise backward error |Ax - b| / (|A| |x| + |b|)
+        anorm = float(abs(A).sum(axis=0).max()) if A.nnz else 0.0
+        denom = anorm * float(np.linalg.norm(x, 1)) + float(np.linalg.norm(bf, 1))
+        ok = bool(np.all(np.isfinite(x)) and rn <= 1e-8 * max(denom, np.finfo(float).tiny))
+        return x.reshape(b.shape).astype(b.dtype), rn, ok
+
+
+def solve_direct(
+    H: BlockSparseMatrix,
+    b: Float[ArrayLike, "num_poses 3"],
+    *,
+    throw: bool = False,
+) -> SparseSolution:
+    """Solve ``H x = b`` (``H`` SPD) by a sparse direct factorisation on the host.
+
+    The system is permuted by a minimum-degree ordering (SuperLU's ``MMD_AT_PLUS_A``, computed
+    once per pattern from the structure) and factorised by SciPy's ``splu`` with diagonal pivots
+    (``SymmetricMode``; for SPD ``H`` that is ``LDLᵀ`` in LU form) through ``jax.pure_callback``;
+    the CSC layout is a precomputed gather, so a call costs one numeric factorisation and two
+    triangular solves. The host computes in float64 and returns ``b``'s dtype. Differentiable in
+    ``H`` and ``b`` (forward and reverse) through ``jax.lax.custom_linear_solve``: the adjoint
+    solve reuses the forward factorisation. Under ``jax.vmap`` problems are solved one after the
+    other on the host (``vmap_method="sequential"``).
+
+    Failure (singular or indefinite ``H``, non-finite values) gives ``converged = False`` and
+    ``x = 0``; with ``throw=True`` it raises instead (``eqx.error_if``; not under ``vmap``).
+    Needs SciPy (imported on first use). Static arguments: ``throw`` and ``H.pattern``.
+
+    Example: ``jax.vmap(solve_direct)(H_batch, b_batch)``.
+    """
+    b = _check_rhs(H, b)
+    host = H.pattern.host_direct()
+    dt = b.dtype
+    shapes = (
+        jax.ShapeDtypeStruct(b.shape, dt),
+        jax.ShapeDtypeStruct((), dt),
+        jax.ShapeDtypeStruct((), jnp.bool_),
+    )
+
+    def cb(diag, off, rhs):
+        x, rn, ok = host.solve(diag, off, rhs)
+        return np.asarray(x, dt), np.asarray(rn, dt), np.asarray(ok)
+
+    Hs = jax.lax.stop_gradient(H)
+
+    def _solve(_, rhs):
+        x, rn, ok = jax.pure_callback(cb, shapes, Hs.diag, Hs.off, rhs, vmap_method="sequential")
+        return x, (rn, ok)
+
+    x, (rn, ok) = jax.lax.custom_linear_solve(
+        lambda v: matvec(H, v), b, _solve, symmetric=True, has_aux=True
+    )
+    if throw:
+        x = eqx.error_if(x, ~ok, "solve_direct: H is singular or not positive definite")
+    return SparseSolution(x=x, num_steps=jnp.zeros((), jnp.int32), residual_norm=rn, converged=ok)
+
+
+# --------------------------------------------------------------------------------------------
+# lineax seam
+# --------------------------------------------------------------------------------------------
+
+
+def as_lineax_operator(H: BlockSparseMatrix) -> lx.FunctionLinearOperator:
+    """``H`` as a matrix-free lineax operator on ``(num_poses, 3)`` vectors, tagged symmetric and
+    positive semidefinite, e.g. for ``lx.linear_solve(op, b, lx.CG(rtol, atol),
+    options={"preconditioner": block_jacobi_operator(H)})``."""
+    struct = jax.ShapeDtypeStruct((H.pattern.num_poses, 3), H.diag.dtype)
+    return lx.FunctionLinearOperator(
+        lambda v: matvec(H, v),
+        struct,
+        tags=(lx.symmetric_tag, lx.positive_semidefinite_tag),
+    )
+
+
+def block_jacobi_operator(H: BlockSparseMatrix) -> lx.FunctionLinearOperator:
+    """The block-Jacobi preconditioner of :func:`block_jacobi` as a lineax operator (symmetric,
+    positive definite), the form ``lx.CG`` takes in ``options["preconditioner"]``."""
+    Minv = block_jacobi(H)
+    struct = jax.ShapeDtypeStruct((H.pattern.num_poses, 3), H.diag.dtype)
+    return lx.FunctionLinearOperator(
+        lambda v: jnp.einsum("nij,nj->ni", Minv, v),
+        struct,
+        tags=(lx.symmetric_tag, lx.positive_semidefinite_tag),
+    )
