@@ -8,7 +8,7 @@ import sys
 import pytest
 
 NOTEBOOKS = sorted(
-    (pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("[0-9][0-9]_*.py")
+    (pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("[0-9][0-9]*_*.py")
 )
 
 
