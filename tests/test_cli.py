@@ -10,7 +10,7 @@ import jax.random as jr
 import numpy as np
 import pytest
 
-from jaxslam import geometry, io, sim
+from jaxslam import geometry, io, metrics, sim
 from jaxslam.cli import main
 
 
@@ -158,3 +158,67 @@ def test_console_entry_point_json_is_last_stdout_line(tmp_path):
         [sys.executable, "-m", "jaxslam", "--help"], capture_output=True, text=True, timeout=120
     )
     assert help_.returncode == 0 and "demo" in help_.stdout and "inspect" in help_.stdout
+
+
+def test_ekfslam_on_a_simulated_load2d_run(tmp_path, capsys):
+    sim_out, out = tmp_path / "s", tmp_path / "e"
+    assert main(["simulate", "--out", str(sim_out), "--steps", "60", "--quiet"]) == 0
+    capsys.readouterr()
+    rc = main(["ekfslam", str(sim_out / "run.txt"), "--out", str(out), "--json"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = last_json(cap.out)
+    assert res["steps"] == 61  # a zero-motion first step for pose 0, then 60 odometry edges
+    est = io.read_tum(out / "trajectory.tum")
+    truth = io.read_tum(sim_out / "truth.tum")
+    assert est.pose.shape == truth.pose.shape == (61, 3)
+    np.testing.assert_array_equal(est.timestamp, np.arange(61))  # load2D: the pose id
+    err = np.linalg.norm(est.pose[:, :2] - truth.pose[:, :2], axis=1)
+    chained = io.read_load2d(sim_out / "run.txt").poses  # dead reckoning of the same odometry
+    err_dr = np.linalg.norm(chained[:, :2] - truth.pose[:, :2], axis=1)
+    assert err.mean() < err_dr.mean()
+    header, *rows = (out / "landmarks.csv").read_text().splitlines()
+    assert header == "id,x,y" and len(rows) == res["landmarks"] > 0
+    true_lm = {int(r.split(",")[0]): np.array(r.split(",")[1:], float)
+               for r in (sim_out / "landmarks.csv").read_text().splitlines()[1:]}  # fmt: skip
+    est_lm = np.array([r.split(",")[1:] for r in rows], float)
+    tru_lm = np.stack([true_lm[int(r.split(",")[0])] for r in rows])
+    aligned = float(metrics.landmark_rmse(est_lm, tru_lm).rmse)
+    dr_lm = float(metrics.landmark_rmse(first_sighting_map(sim_out / "run.txt", rows), tru_lm).rmse)
+    print(f"landmarks: aligned RMSE {aligned:.3f} m (SLAM) vs {dr_lm:.3f} m (dead reckoning)")
+    assert aligned < dr_lm  # the SLAM map beats placing each landmark from dead reckoning
+    assert aligned < 0.2
+    assert (out / "map.png").stat().st_size > 0
+    assert 0.5 < res["nis_mean"] < 4.0
+
+
+def first_sighting_map(run_txt, rows):
+    """Landmarks placed from their first sighting at the dead-reckoned pose (the reader's guess)."""
+    g = io.read_load2d(run_txt)
+    pos = {int(i): xy for i, xy in zip(g.landmark_ids, g.landmarks)}
+    return np.stack([pos[int(r.split(",")[0])] for r in rows])
+
+
+def test_ekfslam_rejects_a_broken_odometry_chain(tmp_path, capsys):
+    f = tmp_path / "gap.txt"
+    f.write_text(
+        "ODOMETRY 0 1 1 0 0 0.01 0 0 0.01 0 0.01\nODOMETRY 2 3 1 0 0 0.01 0 0 0.01 0 0.01\n"
+    )
+    rc = main(["ekfslam", str(f), "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert str(f) in err and "odometry" in err
+
+
+@pytest.mark.slow
+def test_ekfslam_mrclam_landmark_map(datasets, tmp_path, capsys):
+    """MRCLAM robot 1 with a priori noise: the reference NumPy EKF-SLAM reaches 0.094 m."""
+    rc = main(["ekfslam", str(datasets / "landmark" / "MRCLAM_Dataset1"), "--out", str(tmp_path),
+               "--json", "--quiet"])  # fmt: skip
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = last_json(cap.out)
+    assert res["steps"] == 97890 and res["landmarks"] == 15
+    assert res["landmark_rmse"] < 0.15
+    rows = (tmp_path / "trajectory.tum").read_text().splitlines()
+    assert sum(1 for r in rows if not r.startswith("#")) == 97890

@@ -11,9 +11,15 @@ from ._common import EXIT_DATA, EXIT_OK, EXIT_USAGE, Command, Context, UsageErro
 
 
 def _commands() -> list[Command]:
-    from . import _demo, _inspect, _montecarlo, _simulate
+    from . import _demo, _ekfslam, _inspect, _montecarlo, _simulate
 
-    return [_demo.COMMAND, _inspect.COMMAND, _montecarlo.COMMAND, _simulate.COMMAND]
+    return [
+        _demo.COMMAND,
+        _ekfslam.COMMAND,
+        _inspect.COMMAND,
+        _montecarlo.COMMAND,
+        _simulate.COMMAND,
+    ]
 
 
 def build_parser(commands: list[Command] | None = None) -> argparse.ArgumentParser:

@@ -1,0 +1,286 @@
+"""``jaxslam ekfslam INPUT``: EKF-SLAM on a gtsam load2D file (odometry + range-bearing lines, e.g.
+``victoria_park.txt`` or a file written by ``jaxslam simulate``) or an UTIAS MRCLAM dataset
+directory. Writes ``trajectory.tum``, ``landmarks.csv`` and ``map.png`` (CONVENTIONS.md).
+
+Data preparation (host, NumPy), then :func:`jaxslam.filters.run_ekf_slam` with known data
+association, run in fixed-size chunks of steps (one compilation; a progress bar on stderr between
+chunks; padded steps are exact no-ops).
+
+- load2D: the odometry edges ``i -> i+1`` (pose index order) are the controls of
+  ``models.odometry_motion`` with each edge's covariance; other edges (loop closures) are not used
+  by a filter and are counted. A zero-motion first step lets the sightings of pose 0 be
+  processed. Each sighting's own noise is used when all are equal (as in Victoria Park);
+  otherwise the median ``R`` (logged). Landmark slots are the file's landmarks.
+- MRCLAM: each odometry record ``(t, v, ω)`` is a step of ``models.velocity_motion`` over ``dt`` =
+  the time to the next record, with noise growing with the motion
+  (``models.velocity_noise_cov``, alphas below); sightings of landmarks (subjects 6-20) go to the
+  step whose interval holds their time; other robots' sightings are dropped by the reader. A
+  priori noise (no tuning on the ground truth): range σ 0.15 m, bearing σ 0.07 rad, alphas
+  ``(0.01 m²/m, 0.001 m²/rad, 0.01 rad²/m, 0.01 rad²/rad)``, start at the origin. The map is
+  scored against ``Landmark_Groundtruth.dat`` after an SE(2) alignment, with subjects 11 and 17
+  swapped back (their labels are swapped in the dataset; SOURCES.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+from typing import Any
+
+import numpy as np
+
+from ._common import Command, Context, UsageError
+
+MRCLAM_R_SIGMAS = (0.15, 0.07)
+MRCLAM_ALPHAS = (0.01, 0.001, 0.01, 0.01)
+CHUNK = 2048
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", type=int, default=1, help="MRCLAM robot number 1-5 (default 1)")
+    p.add_argument("--plot-ellipses", type=float, default=3.0,
+                   help="n-sigma of the landmark ellipses in map.png (default 3)")  # fmt: skip
+
+
+def _pad_obs(step_of: np.ndarray, z: np.ndarray, ids: np.ndarray, num_steps: int):
+    """Group measurements by step into padded (T, K) arrays, keeping their order within a step."""
+    order = np.argsort(step_of, kind="stable")
+    step_of, z, ids = step_of[order], z[order], ids[order]
+    counts = np.bincount(step_of, minlength=num_steps)
+    K = max(int(counts.max()) if counts.size else 0, 1)
+    Z = np.zeros((num_steps, K, 2))
+    Z[..., 0] = 1.0  # a harmless range in padded slots
+    I = np.zeros((num_steps, K), dtype=np.int64)
+    V = np.zeros((num_steps, K), dtype=bool)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(step_of.size) - start[step_of]
+    Z[step_of, slot] = z
+    I[step_of, slot] = ids
+    V[step_of, slot] = True
+    return Z, I, V
+
+
+def _from_load2d(path: pathlib.Path, ctx: Context):
+    from .. import io
+
+    g = io.read_load2d(path)
+    P = g.num_poses
+    if P < 2:
+        raise io.DataFormatError(path, None, "EKF-SLAM needs at least two poses")
+    rb = g.obs_kind == io.OBS_RANGE_BEARING
+    if not np.all(rb):
+        raise io.DataFormatError(path, None, "EKF-SLAM reads range-bearing landmark lines only")
+    chain = {}
+    for e in range(g.num_edges):
+        if g.j[e] == g.i[e] + 1 and g.i[e] not in chain:
+            chain[int(g.i[e])] = e
+    missing = [k for k in range(P - 1) if k not in chain]
+    if missing:
+        k = missing[0]
+        raise io.DataFormatError(
+            path, None,
+            f"no odometry edge from pose id {g.pose_ids[k]} to the next pose id "
+            f"{g.pose_ids[k + 1]}: EKF-SLAM needs an odometry chain",
+        )  # fmt: skip
+    edges = np.array([chain[k] for k in range(P - 1)])
+    ctx.log(f"ekfslam: {P} poses, {g.num_landmarks} landmarks, {g.num_obs} sightings, "
+            f"{g.num_edges - edges.size} non-chain edges not used")  # fmt: skip
+    controls = np.concatenate([np.zeros((1, 3)), g.z[edges]])
+    Q = np.concatenate([np.zeros((1, 3, 3)), np.linalg.inv(g.info[edges])])
+    Q = 0.5 * (Q + np.swapaxes(Q, 1, 2))
+    Rs = np.linalg.inv(g.obs_info)
+    R = np.median(Rs, axis=0) if Rs.size else np.diag([1.0, 0.1])
+    if Rs.size and not np.allclose(Rs, Rs[0]):
+        ctx.log("ekfslam: sightings carry different noise; using the median R for all")
+    Z, I, V = _pad_obs(g.obs_pose.astype(np.int64), g.obs_z, g.obs_landmark.astype(np.int64), P)
+    return {
+        "kind": "load2d",
+        "controls": controls,
+        "Q": Q,
+        "z": Z,
+        "ids": I,
+        "valid": V,
+        "R": R,
+        "num_landmarks": max(g.num_landmarks, 1),
+        "landmark_ids": g.landmark_ids,
+        "x0": g.poses[0],
+        "times": None,  # load2D has no timestamps: the pose id is written
+        "row_ids": g.pose_ids,
+        "motion": "odometry",
+    }
+
+
+def _from_mrclam(path: pathlib.Path, robot: int, ctx: Context):
+    from .. import io
+
+    d = io.read_mrclam(path, robot=robot)
+    t = d.odometry_time
+    T = t.size
+    dt = np.diff(t, append=t[-1])
+    controls = np.column_stack([d.odometry[:, 0], d.odometry[:, 1], dt])
+    step = np.searchsorted(t, d.measurement_time, side="right") - 1
+    keep = step >= 0  # sightings before the first odometry record have no pose yet
+    subject = d.measurement_subject[keep]
+    Z, I, V = _pad_obs(step[keep], d.measurement[keep], subject - 6, T)
+    ctx.log(f"ekfslam: MRCLAM robot {robot}: {T} odometry records, {int(keep.sum())} landmark "
+            f"sightings ({int((~keep).sum())} before the first record dropped)")  # fmt: skip
+    return {
+        "kind": "mrclam",
+        "controls": controls,
+        "Q": None,
+        "z": Z,
+        "ids": I,
+        "valid": V,
+        "R": np.diag(np.square(MRCLAM_R_SIGMAS)),
+        "num_landmarks": 15,
+        "landmark_ids": np.arange(6, 21),
+        "x0": np.zeros(3),
+        "times": t,
+        "row_ids": None,
+        "motion": "velocity",
+        "data": d,
+    }
+
+
+def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
+    import jax
+    import jax.numpy as jnp
+
+    from .. import filters, io, metrics, models, plot
+
+    path = pathlib.Path(args.input)
+    if not path.exists():
+        raise FileNotFoundError(2, "No such file or directory", str(path))
+    if args.robot < 1 or args.robot > 5:
+        raise UsageError(f"--robot must be 1-5, got {args.robot}")
+    data = _from_mrclam(path, args.robot, ctx) if path.is_dir() else _from_load2d(path, ctx)
+
+    controls = jnp.asarray(data["controls"])
+    T = controls.shape[0]
+    if data["motion"] == "velocity":
+        motion = models.velocity_motion
+        alphas = jnp.asarray(MRCLAM_ALPHAS)
+        Q = jax.vmap(models.velocity_noise_cov, in_axes=(0, None))(controls, alphas)
+    else:
+        motion = models.odometry_motion
+        Q = jnp.asarray(data["Q"])
+    z, ids, valid = jnp.asarray(data["z"]), jnp.asarray(data["ids"]), jnp.asarray(data["valid"])
+    R = jnp.asarray(data["R"])
+    L = int(data["num_landmarks"])
+
+    # fixed-size chunks: one compilation, progress between chunks, padded steps are no-ops
+    chunk = min(CHUNK, T)
+    n_chunks = -(-T // chunk)
+    pad = n_chunks * chunk - T
+
+    def padded(a, fill=0):
+        return jnp.concatenate([a, jnp.full((pad, *a.shape[1:]), fill, a.dtype)]) if pad else a
+
+    controls_p, Q_p = padded(controls), padded(Q)
+    z_p, ids_p, valid_p = padded(z, 1), padded(ids), padded(valid, False)
+
+    @jax.jit
+    def run_chunk(state, u, q, zz, ii, vv):
+        return filters.run_ekf_slam(motion, state, u, q, zz, ii, vv, R)
+
+    b0 = filters.Gaussian(mean=jnp.asarray(data["x0"]), cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8])))
+    state = filters.init_slam_state(b0, L)
+    sl = slice(0, chunk)
+    t0 = time.perf_counter()
+    compiled = run_chunk.lower(
+        state, controls_p[sl], Q_p[sl], z_p[sl], ids_p[sl], valid_p[sl]
+    ).compile()
+    compile_s = time.perf_counter() - t0
+    means, covs, nis, nup = [], [], [], []
+    t0 = time.perf_counter()
+    for c in ctx.progress(range(n_chunks), desc="ekfslam"):
+        sl = slice(c * chunk, (c + 1) * chunk)
+        res = compiled(state, controls_p[sl], Q_p[sl], z_p[sl], ids_p[sl], valid_p[sl])
+        state = res.final
+        means.append(np.asarray(res.pose.mean[1:]))
+        covs.append(np.asarray(res.pose.cov[1:]))
+        nis.append(np.asarray(res.nis))
+        nup.append(np.asarray(res.num_updates))
+    jax.block_until_ready(state)
+    seconds = time.perf_counter() - t0
+    mean = np.concatenate(means)[:T]
+    nis_all, nup_all = np.concatenate(nis)[:T], np.concatenate(nup)[:T]
+    seen = np.asarray(state.seen)
+    lm = np.asarray(state.landmarks)
+    lm_cov = np.asarray(state.cov)
+
+    # outputs
+    if data["kind"] == "load2d":
+        rows, times = mean, None  # step t ends at pose index t
+    else:
+        rows, times = np.concatenate([data["x0"][None], mean[:-1]]), data["times"]  # pose at t_k
+    io.write_tum(ctx.path("trajectory.tum"), rows, times)
+    with open(ctx.path("landmarks.csv"), "w") as f:
+        f.write("id,x,y\n")
+        for k in np.nonzero(seen)[0]:
+            f.write(f"{int(data['landmark_ids'][k])},{lm[k, 0]:.17g},{lm[k, 1]:.17g}\n")
+    result: dict[str, Any] = {
+        "input": str(path),
+        "steps": int(T),
+        "landmarks": int(seen.sum()),
+        "seconds": seconds,
+        "compile_seconds": compile_s,
+        "nis_mean": float(nis_all.sum() / max(2 * nup_all.sum(), 1)) * 2.0,
+        "updates": int(nup_all.sum()),
+        "dropped": int(state.num_dropped),
+    }
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    ax.plot(rows[:, 0], rows[:, 1], lw=0.6, color="C0", label="EKF-SLAM trajectory")
+    idx = np.nonzero(seen)[0]
+    ax.scatter(lm[idx, 0], lm[idx, 1], marker="+", color="C3", s=40, label="landmarks (estimate)")
+    for k in idx:
+        s = 3 + 2 * k
+        plot.covariance_ellipse(lm[k], lm_cov[s : s + 2, s : s + 2], n_sigma=args.plot_ellipses,
+                                ax=ax, edgecolor="C3", alpha=0.7)  # fmt: skip
+    if data["kind"] == "mrclam":
+        d = io.swap_mrclam_landmarks(data["data"])
+        truth = {int(s): xy for s, xy in zip(d.landmark_subject, d.landmark)}
+        est_ids = data["landmark_ids"][idx]
+        have = np.array([int(s) in truth for s in est_ids])
+        est = lm[idx][have]
+        tru = np.stack([truth[int(s)] for s in est_ids[have]])
+        score = metrics.landmark_rmse(jnp.asarray(est), jnp.asarray(tru))
+        result["landmark_rmse"] = float(score.rmse)
+        result["landmark_rmse_note"] = "SE(2)-aligned; ground truth of subjects 11 and 17 swapped"
+        # draw the truth in the estimate's frame: the inverse of the estimate->truth alignment
+        from .. import geometry
+
+        inv = geometry.inverse(score.alignment.pose)
+        tru_est = np.asarray(
+            jax.vmap(geometry.transform_from, in_axes=(None, 0))(inv, jnp.asarray(tru))
+        )
+        ax.scatter(tru_est[:, 0], tru_est[:, 1], s=60, facecolors="none", edgecolors="k",
+                   label="ground truth (aligned)")  # fmt: skip
+        ax.set_title(f"EKF-SLAM, MRCLAM robot {args.robot}: landmark RMSE "
+                     f"{result['landmark_rmse']:.3f} m (aligned)")  # fmt: skip
+    else:
+        ax.set_title(f"EKF-SLAM on {path.name}: {int(seen.sum())} landmarks, "
+                     f"{args.plot_ellipses:g}σ ellipses")  # fmt: skip
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="best", fontsize=8)
+    plot.save(fig, ctx.path("map.png"))
+    ctx.log(f"ekfslam: wrote trajectory.tum, landmarks.csv, map.png into {ctx.out}")
+    return result
+
+
+COMMAND = Command(
+    name="ekfslam",
+    help="EKF-SLAM on a gtsam load2D file or an MRCLAM directory "
+    "(trajectory.tum, landmarks.csv, map.png)",
+    add_arguments=_add_arguments,
+    run=_run,
+)
