@@ -252,3 +252,13 @@ def test_float32_works():
     np.testing.assert_allclose(g.exp(xi), a, atol=1e-5)
     grad = jax.grad(lambda p: jnp.sum(g.log(p)))(a)
     assert bool(jnp.all(jnp.isfinite(grad)))
+
+
+def test_wrap_angle_keeps_in_range_values_bit_exact():
+    th = np.random.default_rng(0).uniform(-np.pi, np.pi, 1000)
+    np.testing.assert_array_equal(np.asarray(g.wrap_angle(jnp.asarray(th))), th)
+    assert float(g.wrap_angle(-0.3)) == -0.3
+    th32 = th.astype(np.float32)
+    th32 = th32[(th32 >= np.float32(-np.pi)) & (th32 < np.float32(np.pi))]
+    np.testing.assert_array_equal(np.asarray(g.wrap_angle(jnp.asarray(th32))), th32)
+    assert float(jax.grad(g.wrap_angle)(0.5)) == 1.0

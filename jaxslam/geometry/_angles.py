@@ -13,13 +13,16 @@ def wrap_angle(theta: Float[ArrayLike, "*batch"]) -> Float[Array, "*batch"]:
     In floating point the formula can round to exactly ``+pi`` (e.g. ``theta`` one ulp below
     ``-pi``, where ``theta + pi`` is a tiny negative number and its ``mod 2 pi`` rounds up to
     ``2 pi``); such results are moved to ``-pi`` by subtracting ``2 pi``, so the range really is
-    half-open and the derivative stays 1.
+    half-open and the derivative stays 1. Angles already in [-pi, pi) are returned bit for bit
+    (the formula alone would perturb them by an ulp or two).
 
     Static arguments: none.
     """
     theta = jnp.asarray(theta)
     wrapped = jnp.mod(theta + jnp.pi, 2.0 * jnp.pi) - jnp.pi
-    return jnp.where(wrapped >= jnp.pi, wrapped - 2.0 * jnp.pi, wrapped)
+    wrapped = jnp.where(wrapped >= jnp.pi, wrapped - 2.0 * jnp.pi, wrapped)
+    inside = (theta >= -jnp.pi) & (theta < jnp.pi)
+    return jnp.where(inside, theta, wrapped)
 
 
 def angle_diff(
