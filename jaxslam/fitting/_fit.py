@@ -30,8 +30,8 @@ class LocalizationNoise(eqx.Module):
     the wild trial points of a line search (σ is kept in [6e-6, 403]; the loss is flat outside).
     """
 
-    log_sigma_odometry: Float[Array, 3]
-    log_sigma_measurement: Float[Array, 2]
+    log_sigma_odometry: Float[Array, "3"]
+    log_sigma_measurement: Float[Array, "2"]
 
     @property
     def odometry_cov(self) -> Float[Array, "3 3"]:

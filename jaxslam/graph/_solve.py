@@ -45,8 +45,8 @@ class GraphSolution(eqx.Module):
 
 class _Args(eqx.Module):
     graph: PoseGraph
-    anchor: Float[Array, 3]
-    prior_weight: Float[Array, 3]
+    anchor: Float[Array, "3"]
+    prior_weight: Float[Array, "3"]
     poses0: Float[Array, "num_poses 3"]
 
 

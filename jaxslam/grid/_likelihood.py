@@ -161,7 +161,7 @@ def lookup_distance(
 def likelihood_field_log_prob(
     dist_map: Float[ArrayLike, "rows cols"],
     spec: GridSpec,
-    pose: Float[ArrayLike, 3],
+    pose: Float[ArrayLike, "3"],
     ranges: Float[ArrayLike, " num_beams"],
     angles: Float[ArrayLike, " num_beams"],
     params: LikelihoodFieldParams,

@@ -91,7 +91,7 @@ def num_ray_samples(spec: GridSpec, params: MappingParams) -> int:
 
 def inverse_sensor_model(
     spec: GridSpec,
-    pose: Float[ArrayLike, 3],
+    pose: Float[ArrayLike, "3"],
     range_: Float[ArrayLike, ""],
     angle: Float[ArrayLike, ""],
     params: MappingParams,
@@ -167,7 +167,7 @@ def _check_grid(grid, spec: GridSpec) -> Array:
 def integrate_scan(
     grid_logodds: Float[ArrayLike, "rows cols"],
     spec: GridSpec,
-    pose: Float[ArrayLike, 3],
+    pose: Float[ArrayLike, "3"],
     ranges: Float[ArrayLike, " num_beams"],
     angles: Float[ArrayLike, " num_beams"],
     params: MappingParams,

@@ -39,7 +39,7 @@ class GridSpec(eqx.Module):
     rows go up in ``y``. Build one from a trajectory with :func:`spec_from_poses`.
     """
 
-    origin: Float[Array, 2] = eqx.field(converter=_origin)
+    origin: Float[Array, "2"] = eqx.field(converter=_origin)
     resolution: float = eqx.field(static=True, converter=float)
     shape: tuple[int, int] = eqx.field(static=True, converter=lambda s: tuple(int(v) for v in s))
 
@@ -60,7 +60,7 @@ class GridSpec(eqx.Module):
     def width(self) -> int:
         return self.shape[1]
 
-    def bounds(self) -> Float[Array, 4]:
+    def bounds(self) -> Float[Array, "4"]:
         """``(x_min, x_max, y_min, y_max)`` of the area the grid covers, metres."""
         ox, oy = self.origin[0], self.origin[1]
         r = self.resolution
