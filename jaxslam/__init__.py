@@ -1,21 +1,33 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
-Sub-namespaces: ``geometry``, ``models``, ``filters``, ``fitting``, ``montecarlo``, ``sim``, ``io``,
-``metrics``, ``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
+Sub-namespaces: ``geometry``, ``models``, ``filters`` (KF/EKF, localization, EKF-SLAM, data
+association, smoother), ``graph`` (pose graphs; ``graph.sparse``), ``grid`` (occupancy grids),
+``fitting``, ``montecarlo``, ``sim``, ``io``, ``metrics``, the toolbox (``deadreckoning``,
+``planning``, ``localization``, ``estimation``, ``alignment``, ``features``, ``topology``),
+``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
 
 float64: jaxslam never flips ``jax_enable_x64`` on import. Call :func:`enable_x64` (or set
 ``JAX_ENABLE_X64=1``) before creating arrays when you need double precision; the CLI does so.
 """
 
 from . import (
+    alignment as alignment,
+    deadreckoning as deadreckoning,
+    estimation as estimation,
+    features as features,
     filters as filters,
     fitting as fitting,
     geometry as geometry,
+    graph as graph,
+    grid as grid,
     io as io,
+    localization as localization,
     metrics as metrics,
     models as models,
     montecarlo as montecarlo,
+    planning as planning,
     sim as sim,
+    topology as topology,
 )
 from ._config import enable_x64 as enable_x64
 
