@@ -150,3 +150,67 @@ ax.set_ylabel("range [m]")
 ax.set_title("robust vs naive recursive mean")
 ax.legend()
 print("wrote", plot.save(fig, os.path.join(OUT, "08a_toolbox_planning.png")))
+
+# %% [markdown]
+# ## Dead reckoning: error growth, a forgetful local map, and zero-velocity updates
+# Odometry `(d, Δθ)` integrates to `x = Σ dᵢ cos θᵢ`, `y = Σ dᵢ sin θᵢ`, `θᵢ = Σ Δθ_k`; its
+# covariance grows with the distance driven. A sighting stays in the local map only while the
+# heading σ since it is below 30° and the predicted position error below 30 % of its range. A
+# biased gyro makes the heading drift; while the robot stands still a zero-velocity update (ZUPT)
+# stops the drift and learns the bias.
+
+# %%
+from jaxslam import (
+    deadreckoning as dr,  # noqa: E402
+    filters,  # noqa: E402
+)
+
+n_steps = 60 if SMOKE else 200
+dist = jnp.full(n_steps, 0.25)
+turn = jnp.full(n_steps, 0.02)
+belief = dr.dead_reckon_odometry(dist, turn, 0.05, 0.1)
+lmap = dr.local_map_init(8)
+lmap = dr.local_map_add(lmap, belief.mean[0], jnp.array([4.0, 0.6]))
+usable = []
+for k in range(n_steps):
+    Qk = jnp.diag(jnp.array([0.05**2 * 0.25, 0.1**2 * 0.25]))  # per-metre noise of 0.25 m steps
+    lmap = dr.local_map_predict(lmap, belief.mean[k], jnp.array([0.25, 0.02]), Qk)
+    q = dr.local_map_query(lmap, belief.mean[k + 1])
+    lmap = dr.local_map_forget(lmap, q)
+    usable.append(bool(q.usable[0]))
+forget_step = usable.index(False) if False in usable else None
+print(f"the sighting is forgotten after {forget_step} steps ({0.25 * (forget_step or 0):.1f} m)")
+assert forget_step is not None
+
+bias, dt = 0.02, 0.1
+us = jnp.concatenate([jnp.tile(jnp.array([0.0, bias, dt, 1.0]), (100, 1)),
+                      jnp.tile(jnp.array([0.1, bias, dt, 0.0]), (n_steps, 1))])  # fmt: skip
+b0 = filters.Gaussian(mean=jnp.zeros(4), cov=jnp.diag(jnp.array([1e-9, 1e-9, 1e-9, 0.05**2])))
+heading = {}
+for flag in (True, False):
+
+    def step(b, u, flag=flag):
+        b = dr.zupt_step(b, u, sigma_d=0.02, sigma_g=0.01, sigma_b=1e-4, zupt=flag)
+        return b, b
+
+    heading[flag] = jax.lax.scan(step, b0, us)[1]
+
+fig2, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5))
+m, P = np.asarray(belief.mean), np.asarray(belief.cov)
+a1.plot(m[:, 0], m[:, 1], "C0-", label="dead reckoning")
+for k in range(10, n_steps + 1, 20):
+    plot.covariance_ellipse(m[k, :2], P[k, :2, :2], n_sigma=2.0, ax=a1, edgecolor="C0")
+p0 = np.asarray(lmap.points[0])
+a1.plot(*p0, "k*", ms=10, label=f"sighting (forgotten after {forget_step} steps)")
+a1.set_aspect("equal", adjustable="datalim")
+a1.legend(fontsize=8)
+a1.set_title("error growth and the forgetful local map")
+t = np.arange(us.shape[0]) * dt
+for flag, lab in ((True, "with ZUPT"), (False, "without ZUPT")):
+    a2.plot(t, np.degrees(np.asarray(heading[flag].mean[:, 2])), label=f"heading error, {lab}")
+a2.axvline(10.0, color="0.6", ls=":", label="starts moving")
+a2.set_xlabel("time [s]")
+a2.set_ylabel("deg")
+a2.legend(fontsize=8)
+a2.set_title("gyro bias 0.02 rad/s: ZUPT while standing still")
+print("wrote", plot.save(fig2, os.path.join(OUT, "08a_dead_reckoning.png")))
