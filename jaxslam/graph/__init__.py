@@ -10,6 +10,7 @@ from ._graph import PoseGraph as PoseGraph, from_io as from_io
 from ._relax import RelaxationResult as RelaxationResult, relax as relax
 from ._residuals import edge_residuals as edge_residuals, error as error
 from ._solve import PRIOR_SIGMAS as PRIOR_SIGMAS, GraphSolution as GraphSolution, solve as solve
+from ._sparse_solve import solve_sparse as solve_sparse
 
 __all__ = [
     "PRIOR_SIGMAS",
@@ -21,5 +22,6 @@ __all__ = [
     "from_io",
     "relax",
     "solve",
+    "solve_sparse",
     "sparse",
 ]

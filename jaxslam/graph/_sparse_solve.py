@@ -1,0 +1,326 @@
+"""Sparse Gauss-Newton / Levenberg-Marquardt for real pose graphs (one compiled call)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, ArrayLike, Float
+
+from .. import geometry
+from ._graph import PoseGraph
+from ._residuals import _check_poses, error
+from ._solve import PRIOR_SIGMAS, GraphSolution
+from ._sparse import (
+    BlockPattern,
+    add_prior,
+    damp,
+    matvec,
+    normal_equations,
+    solve_direct,
+    solve_pcg,
+)
+
+_SUCCESS = int(optx.RESULTS.successful._value)
+_MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
+_DIVERGED = int(optx.RESULTS.nonlinear_divergence._value)
+_SINGULAR = int(optx.RESULTS.singular._value)
+_NONFINITE = int(optx.RESULTS.nonfinite._value)
+
+#: gtsam's ``LevenbergMarquardtParams`` defaults used here.
+_LAMBDA_FACTOR = 10.0
+_LAMBDA_UPPER = 1e5
+_MIN_MODEL_FIDELITY = 1e-3
+
+
+def _edge_residual(x_i, x_j, z, L):
+    """One edge's whitened residual ``L · Logmap(between(z, between(x_i, x_j)))`` (gtsam)."""
+    return L @ geometry.log(geometry.between(z, geometry.between(x_i, x_j)))
+
+
+_edge_jacobians = jax.vmap(jax.jacfwd(_edge_residual, argnums=(0, 1)))
+_edge_residuals = jax.vmap(_edge_residual)
+
+
+class _State(eqx.Module):
+    poses: Array
+    cost: Array  # F plus the prior term, at ``poses``
+    lam: Array
+    num_steps: Array
+    num_accepted: Array
+    done: Array
+    status: Array
+
+
+def _solve_impl(
+    pattern: BlockPattern,
+    graph: PoseGraph,
+    poses0: Array,
+    max_steps: Array,
+    rtol: Array,
+    atol: Array,
+    prior_sigmas: Array,
+    lambda_initial: Array,
+    *,
+    solver: str,
+    linear: str,
+    pcg_rtol: float | None,
+    pcg_max_steps: int,
+) -> GraphSolution:
+    dt = poses0.dtype
+    c = lambda v: jnp.asarray(v, dt)
+    W = 1.0 / prior_sigmas
+    anchor = poses0[0]
+    pad = ~graph.pose_mask  # pad poses: held fixed
+    eye = jnp.eye(3, dtype=dt)
+
+    def prior_residual(x0):
+        return W * geometry.log(geometry.between(anchor, x0))
+
+    def cost(poses):
+        r = jnp.where(
+            graph.mask[:, None],
+            _edge_residuals(poses[graph.i], poses[graph.j], graph.z, graph.sqrt_info),
+            c(0.0),
+        )
+        rp = prior_residual(poses[0])
+        return 0.5 * jnp.sum(r * r) + 0.5 * jnp.sum(rp * rp)
+
+    def linearise(poses):
+        xi, xj = poses[graph.i], poses[graph.j]
+        r = _edge_residuals(xi, xj, graph.z, graph.sqrt_info)
+        J_i, J_j = _edge_jacobians(xi, xj, graph.z, graph.sqrt_info)
+        H, g = normal_equations(pattern, r, J_i, J_j, graph.mask)
+        H, g = add_prior(H, g, 0, prior_residual(poses[0]), jax.jacfwd(prior_residual)(poses[0]))
+        # pad poses: identity block, zero gradient, so their step is exactly zero
+        H = eqx.tree_at(
+            lambda m: m.diag, H, H.diag + jnp.where(pad[:, None, None], eye[None], c(0.0))
+        )
+        g = jnp.where(pad[:, None], c(0.0), g)
+        return H, g
+
+    def linear_solve(A, b):
+        if linear == "direct":
+            sol = solve_direct(A, b)
+            return sol.x, sol.converged
+        sol = solve_pcg(A, b, rtol=pcg_rtol, max_steps=pcg_max_steps)
+        # an inexact CG step is still a descent direction; the accept test guards it
+        return sol.x, jnp.all(jnp.isfinite(sol.x))
+
+    def retract(poses, delta):
+        new = poses + delta
+        return new.at[:, 2].set(geometry.wrap_angle(new[:, 2]))
+
+    def body(s: _State) -> _State:
+        H, g = linearise(s.poses)
+        A = damp(H, s.lam, mode="identity") if solver == "lm" else H
+        delta, ok = linear_solve(A, -g)
+        new = retract(s.poses, delta)
+        new_cost = cost(new)
+        ok = ok & jnp.isfinite(new_cost)
+        actual = s.cost - new_cost
+        # decrease of the undamped linear model: -(gᵀδ + ½ δᵀHδ)
+        pred = -(jnp.sum(g * delta) + 0.5 * jnp.sum(delta * matvec(H, delta)))
+        tol = jnp.maximum(atol, rtol * s.cost)
+        negligible = ok & (jnp.abs(actual) <= tol) & (pred <= tol)
+        rho = actual / jnp.where(pred > 0, pred, c(1.0))
+        if solver == "lm":
+            accept = ok & (actual > 0) & ((pred <= 0) | (rho > _MIN_MODEL_FIDELITY))
+            lam = jnp.where(accept, s.lam / _LAMBDA_FACTOR, s.lam * _LAMBDA_FACTOR)
+            converged = (accept & (actual <= tol)) | (~accept & negligible)
+            gave_up = ~accept & ~converged & (lam > _LAMBDA_UPPER)
+            done = converged | gave_up
+            status = jnp.where(converged, _SUCCESS, _DIVERGED)
+        else:
+            accept = ok & (actual > 0)
+            lam = s.lam
+            converged = (accept & (actual <= tol)) | (~accept & negligible)
+            done = converged | ~accept
+            status = jnp.where(converged, _SUCCESS, jnp.where(ok, _DIVERGED, _SINGULAR))
+        return _State(
+            poses=jnp.where(accept, new, s.poses),
+            cost=jnp.where(accept, new_cost, s.cost),
+            lam=lam,
+            num_steps=s.num_steps + 1,
+            num_accepted=s.num_accepted + accept.astype(jnp.int32),
+            done=done,
+            status=jnp.where(done, status, _SUCCESS).astype(jnp.int32),
+        )
+
+    cost0 = cost(poses0)
+    finite0 = jnp.isfinite(cost0) & jnp.all(jnp.isfinite(poses0))
+    init = _State(
+        poses=poses0,
+        cost=cost0,
+        lam=lambda_initial,
+        num_steps=jnp.zeros((), jnp.int32),
+        num_accepted=jnp.zeros((), jnp.int32),
+        done=~finite0,
+        status=jnp.where(finite0, _SUCCESS, _NONFINITE).astype(jnp.int32),
+    )
+    out = jax.lax.while_loop(lambda s: ~s.done & (s.num_steps < max_steps), body, init)
+    status = jnp.where(out.done, out.status, _MAX_STEPS).astype(jnp.int32)
+    final = error(graph, out.poses)
+    return GraphSolution(
+        poses=out.poses,
+        initial_error=error(graph, poses0),
+        final_error=final,
+        num_steps=out.num_steps,
+        num_accepted_steps=out.num_accepted,
+        status=status,
+        converged=(status == _SUCCESS) & jnp.isfinite(final),
+    )
+
+
+_solve_jit = jax.jit(
+    _solve_impl,
+    static_argnames=(
+        "pattern",
+        "solver",
+        "linear",
+        "pcg_rtol",
+        "pcg_max_steps",
+    ),
+)
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def solve_sparse(
+    graph: PoseGraph,
+    poses0: Float[ArrayLike, "num_poses 3"],
+    *,
+    solver: Literal["lm", "gn"] = "lm",
+    linear: Literal["direct", "pcg"] = "direct",
+    max_steps: int = 100,
+    rtol: float = 1e-5,
+    atol: float = 1e-5,
+    prior_sigmas: tuple[float, float, float] = PRIOR_SIGMAS,
+    lambda_initial: float = 1e-5,
+    pcg_rtol: float | None = None,
+    pcg_max_steps: int = 5000,
+    pattern: BlockPattern | None = None,
+) -> GraphSolution:
+    """Minimise the pose-graph error F by sparse Gauss-Newton or Levenberg-Marquardt (gtsam-like).
+
+    Cost: ``½ Σ_e ‖L_e Logmap(between(z_e, between(x_i, x_j)))‖² + ½ ‖W Logmap(between(x0⁰,
+    x_0))‖²`` with ``W = diag(1/prior_sigmas)`` (gtsam's benchmark protocol fixes the gauge with
+    this prior on pose 0 at its initial value); ``final_error``/``initial_error`` are F without
+    the prior. Pad poses (``pose_mask = False``) stay at ``poses0``.
+
+    Each step linearises every edge at once (``vmap`` of ``jax.jacfwd`` of the one-edge
+    whitened residual w.r.t. ``(x_i, x_j)``), assembles ``H = JᵀJ``, ``g = Jᵀr`` block-sparsely
+    with :func:`sparse.normal_equations` on ``pattern`` (built once), and solves
+    ``(H + λI) δ = -g`` (``λ = 0`` for GN) with :func:`sparse.solve_direct` (host SuperLU) or
+    :func:`sparse.solve_pcg` (block-Jacobi CG in JAX). Update: additive in ``(x, y, θ)`` with θ
+    wrapped, as :func:`graph.solve` (it has the same minimisers as gtsam's SE(2) retraction and
+    keeps the Jacobian a plain ``jacfwd`` in the pose coordinates, so this solver and the dense
+    one share one parametrisation; iteration counts can differ from gtsam's by one).
+
+    LM follows gtsam's ``LevenbergMarquardtParams`` defaults: ``λ₀ = lambda_initial``, Levenberg
+    damping ``λI``, a step is accepted when the actual decrease ``ΔF`` is positive and
+    ``ΔF / ΔF_lin > 1e-3`` (``ΔF_lin = -(gᵀδ + ½ δᵀHδ)`` of the undamped model), then
+    ``λ ← λ/10``; else ``λ ← 10λ`` (a failed linear solve counts as a rejection), giving up
+    when ``λ > 1e5``. GN accepts a step only if it lowers the cost. Convergence (gtsam's
+    test): an accepted step whose decrease is ``≤ max(atol, rtol · cost)``, or a step whose
+    actual and predicted changes are both below that (already at the optimum). The whole loop
+    is one ``lax.while_loop`` under ``jit`` (the host solve runs through ``pure_callback``).
+
+    Never raises on values (``throw=False`` behaviour): ``status`` is an ``optimistix.RESULTS``
+    code — 0 converged, ``nonlinear_max_steps_reached`` (``max_steps`` steps, accepted and
+    rejected, without convergence), ``nonlinear_divergence`` (LM: λ passed 1e5; GN: the step
+    raised the cost), ``singular`` (GN: the linear solve failed, e.g. an indeterminate system),
+    ``nonfinite`` (non-finite cost at ``poses0``; no step is taken). ``converged`` is
+    ``status == 0`` and a finite F. NaN never reaches the result poses: a non-finite step is
+    rejected.
+
+    Not differentiable (a while loop with host solves); use :func:`graph.solve` for gradients.
+    Static (recompile on change): ``solver``, ``linear``, ``pcg_rtol``, ``pcg_max_steps``,
+    ``pattern`` and the shapes; ``max_steps``, ``rtol``, ``atol``, ``prior_sigmas`` and
+    ``lambda_initial`` are traced (no recompile). The
+    pattern is built on the host from ``graph.i``/``graph.j``, so call it with concrete arrays,
+    or pass ``pattern=sparse.BlockPattern(i, j, num_poses)`` to call it under ``jit``/``vmap``
+    (every graph in a batch must then have those edge indices):
+    ``jax.vmap(lambda g, p: solve_sparse(g, p, pattern=pat))(graphs, poses0)``.
+
+    Args:
+        graph: the :class:`PoseGraph`.
+        poses0: (num_poses, 3) initial poses ``(x, y, θ)`` (metres, radians).
+        solver: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton).
+        linear: ``"direct"`` (host sparse LU/LDLᵀ, default) or ``"pcg"``.
+        max_steps: the most linear solves (accepted plus rejected steps).
+        rtol, atol: relative and absolute decrease of the cost that ends the solve (gtsam's
+            defaults, 1e-5 each; pass smaller values for a tighter optimum).
+        prior_sigmas: standard deviations of the gauge prior (metres, metres, radians).
+        lambda_initial: LM's initial damping λ₀.
+        pcg_rtol, pcg_max_steps: CG tolerance (default 1e-10 in float64, 1e-5 in float32) and
+            iteration cap, for ``linear="pcg"``.
+        pattern: the :class:`sparse.BlockPattern` of ``(graph.i, graph.j, num_poses)``;
+            ``None`` builds it (needs concrete ``graph.i``/``graph.j``).
+
+    Returns:
+        A :class:`GraphSolution`: ``num_accepted_steps`` are gtsam's iterations,
+        ``num_steps`` every linear solve.
+    """
+    if not isinstance(graph, PoseGraph):
+        raise TypeError(f"graph: expected a PoseGraph, got {type(graph).__name__}")
+    poses0 = _check_poses(poses0, graph)
+    if not jnp.issubdtype(poses0.dtype, jnp.floating):
+        raise ValueError(f"poses0: expected floating-point poses, got dtype {poses0.dtype}")
+    if solver not in ("lm", "gn"):
+        raise ValueError(f"solver: expected 'lm' or 'gn', got {solver!r}")
+    if linear not in ("direct", "pcg"):
+        raise ValueError(f"linear: expected 'direct' or 'pcg', got {linear!r}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps: expected a positive int, got {max_steps!r}")
+    for name, v in (("rtol", rtol), ("atol", atol)):
+        if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+    if not (isinstance(lambda_initial, int | float) and 0 < lambda_initial < _LAMBDA_UPPER):
+        raise ValueError(f"lambda_initial: expected a number in (0, 1e5), got {lambda_initial!r}")
+    if pcg_rtol is not None and not (isinstance(pcg_rtol, int | float) and pcg_rtol >= 0):
+        raise ValueError(f"pcg_rtol: expected None or a number >= 0, got {pcg_rtol!r}")
+    if isinstance(pcg_max_steps, bool) or not isinstance(pcg_max_steps, int) or pcg_max_steps < 1:
+        raise ValueError(f"pcg_max_steps: expected a positive int, got {pcg_max_steps!r}")
+    if len(prior_sigmas) != 3 or not all(float(s) > 0 for s in prior_sigmas):
+        raise ValueError(f"prior_sigmas: expected three positive values, got {prior_sigmas}")
+    if pattern is None:
+        if _is_traced(graph.i) or _is_traced(graph.j):
+            raise ValueError(
+                "pattern: graph.i/graph.j are traced (under jit/vmap); pass "
+                "pattern=sparse.BlockPattern(i, j, num_poses) built from concrete indices"
+            )
+        pattern = BlockPattern(np.asarray(graph.i), np.asarray(graph.j), graph.num_poses)
+    elif not isinstance(pattern, BlockPattern):
+        raise TypeError(f"pattern: expected a sparse.BlockPattern, got {type(pattern).__name__}")
+    else:
+        if pattern.num_poses != graph.num_poses or pattern.num_edges != graph.num_edges:
+            raise ValueError(
+                f"pattern: built for {pattern.num_poses} poses and {pattern.num_edges} edges, "
+                f"the graph has {graph.num_poses} and {graph.num_edges}"
+            )
+        if not (_is_traced(graph.i) or _is_traced(graph.j)) and not (
+            np.array_equal(pattern.edge_i, np.asarray(graph.i))
+            and np.array_equal(pattern.edge_j, np.asarray(graph.j))
+        ):
+            raise ValueError("pattern: its edge indices differ from graph.i/graph.j")
+    return _solve_jit(
+        pattern,
+        graph,
+        poses0,
+        jnp.asarray(max_steps, jnp.int32),
+        jnp.asarray(rtol, poses0.dtype),
+        jnp.asarray(atol, poses0.dtype),
+        jnp.asarray(prior_sigmas, poses0.dtype),
+        jnp.asarray(lambda_initial, poses0.dtype),
+        solver=solver,
+        linear=linear,
+        pcg_rtol=None if pcg_rtol is None else float(pcg_rtol),
+        pcg_max_steps=int(pcg_max_steps),
+    )
