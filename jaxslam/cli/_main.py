@@ -11,15 +11,10 @@ from ._common import EXIT_DATA, EXIT_OK, EXIT_USAGE, Command, Context, UsageErro
 
 
 def _commands() -> list[Command]:
-    from . import _demo, _ekfslam, _inspect, _montecarlo, _simulate
+    from . import _demo, _ekfslam, _inspect, _montecarlo, _posegraph, _simulate
 
-    return [
-        _demo.COMMAND,
-        _ekfslam.COMMAND,
-        _inspect.COMMAND,
-        _montecarlo.COMMAND,
-        _simulate.COMMAND,
-    ]
+    modules = (_demo, _ekfslam, _inspect, _montecarlo, _posegraph, _simulate)
+    return [m.COMMAND for m in modules]
 
 
 def build_parser(commands: list[Command] | None = None) -> argparse.ArgumentParser:

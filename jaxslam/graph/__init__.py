@@ -7,6 +7,11 @@ The block-sparse normal equations and their solves live in :mod:`jaxslam.graph.s
 
 from . import sparse as sparse
 from ._graph import PoseGraph as PoseGraph, from_io as from_io
+from ._init import (
+    lago_initialize as lago_initialize,
+    lago_orientations as lago_orientations,
+    spanning_tree_initialize as spanning_tree_initialize,
+)
 from ._relax import RelaxationResult as RelaxationResult, relax as relax
 from ._residuals import edge_residuals as edge_residuals, error as error
 from ._solve import PRIOR_SIGMAS as PRIOR_SIGMAS, GraphSolution as GraphSolution, solve as solve
@@ -20,8 +25,11 @@ __all__ = [
     "edge_residuals",
     "error",
     "from_io",
+    "lago_initialize",
+    "lago_orientations",
     "relax",
     "solve",
     "solve_sparse",
+    "spanning_tree_initialize",
     "sparse",
 ]

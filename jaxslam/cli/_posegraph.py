@@ -1,0 +1,131 @@
+"""``jaxslam posegraph INPUT``: optimise a 2D pose graph (g2o, TORO or gtsam load2D file) with
+sparse Gauss-Newton or Levenberg-Marquardt (:func:`jaxslam.graph.solve_sparse`); writes
+``optimized.g2o`` (full precision) and, with ``--plot``, ``graph.png``.
+
+F is CONVENTIONS.md's error (½ Σ ‖L · Logmap(between(z, between(x_i, x_j)))‖² over the file's
+edges, gtsam's convention, no prior); the gauge is fixed during the solve by gtsam's prior on the
+first pose. Landmark factors and robust kernels are not supported yet (a clear error); 3D files
+are read by the library but not solved (a clear error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import time
+from typing import Any
+
+from ._common import Command, Context, UsageError
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--solver", choices=("lm", "gn"), default="lm", help="default lm")
+    p.add_argument("--init", choices=("odometry", "lago"), default="odometry",
+                   help="initial guess: the file's values (odometry chaining for files without "
+                        "vertices) or LAGO's orientation-first estimate")  # fmt: skip
+    p.add_argument("--linear", choices=("direct", "pcg"), default="direct",
+                   help="linear solver: host sparse direct (default) or PCG")  # fmt: skip
+    p.add_argument("--max-steps", type=int, default=100, help="maximum solver steps (default 100)")
+    p.add_argument("--plot", action="store_true", help="also write graph.png")
+
+
+def _read(path: pathlib.Path):
+    from .. import io
+
+    name = path.name.lower().removesuffix(".gz")
+    if name.endswith(".graph"):
+        return io.read_toro(path)
+    if name.endswith(".txt"):
+        return io.read_load2d(path)
+    return io.read_g2o(path)
+
+
+def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .. import graph, io
+
+    if args.max_steps < 1:
+        raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
+    path = pathlib.Path(args.input)
+    if not path.exists():
+        raise FileNotFoundError(2, "No such file or directory", str(path))
+    g = _read(path)
+    if g.num_obs:
+        raise io.DataFormatError(
+            path, None,
+            f"{g.num_obs} landmark measurements: the pose-graph solver handles pose-pose edges "
+            "only for now (landmark factors are planned)",
+        )  # fmt: skip
+    if g.num_edges == 0:
+        raise io.DataFormatError(path, None, "no pose-pose edges to optimise")
+    G, poses_file = graph.from_io(g)
+    initial_error = float(graph.error(G, poses_file))
+    if args.init == "lago":
+        init_fn = getattr(graph, "lago_initialize", None)
+        if init_fn is None:  # pragma: no cover - depends on the installed version
+            raise UsageError("--init lago is not available in this version")
+        poses0 = jnp.asarray(np.asarray(init_fn(g)), dtype=poses_file.dtype)
+    else:
+        poses0 = poses_file
+    init_error = float(graph.error(G, poses0))
+    ctx.log(f"posegraph: {g.num_poses} poses, {g.num_edges} edges; F at the file's values "
+            f"{initial_error:.10g}, after --init {args.init} {init_error:.10g}")  # fmt: skip
+    pattern = graph.sparse.BlockPattern(g.i, g.j, G.num_poses)
+
+    def solve(p0):
+        return graph.solve_sparse(G, p0, solver=args.solver, linear=args.linear,
+                                  max_steps=args.max_steps, pattern=pattern)  # fmt: skip
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(solve(poses0))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(solve(poses0))
+    solve_s = time.perf_counter() - t0
+    compile_s = max(first - solve_s, 0.0)
+    poses = np.asarray(sol.poses, dtype=np.float64)
+    io.write_g2o(ctx.path("optimized.g2o"), g, poses=poses)
+    ctx.log(f"posegraph: {args.solver} F {float(sol.final_error):.10g} after "
+            f"{int(sol.num_accepted_steps)} iterations ({int(sol.num_steps)} steps), "
+            f"converged={bool(sol.converged)}; wrote {ctx.path('optimized.g2o')}")  # fmt: skip
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from .. import plot
+
+        fig, ax = plt.subplots(figsize=(8, 8))
+        plot.pose_graph(poses, g.i, g.j, ax=ax, show_vertices=g.num_poses < 2000)
+        ax.set_title(f"{path.name}: F {initial_error:.4g} → {float(sol.final_error):.6g} "
+                     f"({args.solver}, {int(sol.num_accepted_steps)} iterations)")  # fmt: skip
+        plot.save(fig, ctx.path("graph.png"))
+    return {
+        "input": str(path),
+        "poses": int(g.num_poses),
+        "edges": int(g.num_edges),
+        "solver": args.solver,
+        "init": args.init,
+        "initial_error": initial_error,
+        "init_error": init_error,
+        "final_error": float(sol.final_error),
+        "chi2": 2.0 * float(sol.final_error),
+        "iterations": int(sol.num_accepted_steps),
+        "steps": int(sol.num_steps),
+        "converged": bool(sol.converged),
+        "status": int(sol.status),
+        "compile_seconds": compile_s,
+        "solve_seconds": solve_s,
+    }
+
+
+COMMAND = Command(
+    name="posegraph",
+    help="optimise a 2D pose graph (g2o, TORO, load2D) with sparse GN/LM (optimized.g2o, --plot)",
+    add_arguments=_add_arguments,
+    run=_run,
+)
