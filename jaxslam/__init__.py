@@ -1,7 +1,7 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
 Sub-namespaces: ``geometry``, ``models``, ``filters`` (KF/EKF, localization, EKF-SLAM, data
-association, smoother), ``graph`` (pose graphs; ``graph.sparse``), ``grid`` (occupancy grids),
+association, smoother), ``graph`` (pose graphs; ``graph.sparse``), ``grid`` (occupancy grids), ``fastslam`` (grid FastSLAM),
 ``fitting``, ``montecarlo``, ``sim``, ``io``, ``metrics``, the toolbox (``deadreckoning``,
 ``planning``, ``localization``, ``estimation``, ``alignment``, ``features``, ``topology``),
 ``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
@@ -14,6 +14,7 @@ from . import (
     alignment as alignment,
     deadreckoning as deadreckoning,
     estimation as estimation,
+    fastslam as fastslam,
     features as features,
     filters as filters,
     fitting as fitting,

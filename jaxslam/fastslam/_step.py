@@ -1,0 +1,508 @@
+"""Grid FastSLAM (Rao-Blackwellised particle filter): proposal, weighting, mapping, resampling.
+
+One step per laser scan (GMapping's loop, Grisetti et al. 2007):
+
+1. sample ``x_i' = x_i ⊕ (u + w_i)``, ``w_i ~ N(0, Q)`` (:func:`jaxslam.models.odometry_motion`);
+2. improved proposal (``num_iterations > 0``): refine ``x_i'`` by hill climbing on the likelihood
+   field of the scan against particle ``i``'s own map (:func:`match_scan`); with
+   ``num_iterations = 0`` the plain odometry proposal is kept;
+3. weight ``log w_i += likelihood_scale * log p(z | x_i', m_i)`` (likelihood field), normalise with
+   ``logsumexp``;
+4. map: :func:`jaxslam.grid.integrate_scan` of the scan into ``m_i`` at ``x_i'``;
+5. systematic resampling when ``N_eff < N/2`` (:func:`resample`).
+
+Distance maps. Steps 2-3 need the distance map of each particle's map. A full
+:func:`jaxslam.grid.distance_transform` of every particle's map per scan costs
+``O(N H W m)``; instead each step transforms only a **local window** around the sampled pose,
+``(2 h + 1)²`` cells with ``h = ceil((match_range + max_distance) / r) + 1``, cut out of the
+particle's grid with ``lax.dynamic_slice`` (shifted to stay inside the grid). The window's
+transform equals the full one at every cell at least ``max_distance`` inside the window's border
+(or anywhere next to a border the window shares with the grid), because every obstacle within
+the cap of such a cell lies in the window. The endpoint of a beam of range ``<= match_range``
+from the window's centre lies ``max_distance + 1`` cell inside (less the hill climber's motion),
+so matching reads exact distances. Beams longer than ``match_range`` are left out of
+matching and weighting (they still map up to ``mapping.usable_range``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from .. import geometry, grid, models
+from .._types import PRNGKey
+from ..sim._checks import check_value, concrete
+from ._particles import ParticleSet, best_particle, effective_sample_size, normalize_log_weights
+from ._resample import resample
+
+
+def _arr(x) -> Array:
+    a = jnp.asarray(x)
+    if not jnp.issubdtype(a.dtype, jnp.floating):
+        a = a.astype(jnp.zeros(()).dtype)
+    return a
+
+
+class FastSlamParams(eqx.Module):
+    """Configuration of :func:`step` and :func:`run` (metres, radians).
+
+    Attributes:
+        spec: the grid every particle maps into (static shape and resolution).
+        angles: ``(num_beams,)`` beam angles in the sensor frame.
+        odometry_cov: ``(3, 3)`` covariance ``Q`` of the noise on an odometry increment
+            ``(dx, dy, dtheta)``, positive semi-definite (zero = exact odometry).
+        mapping: the inverse sensor model (:class:`jaxslam.grid.MappingParams`).
+        likelihood: the likelihood-field model; its ``max_distance`` is replaced by
+            :attr:`max_distance`.
+        match_step: ``(3,)`` first hill-climbing step in ``(x, y, theta)``; halved after every
+            iteration that finds no better neighbour.
+        likelihood_scale: factor on the log-likelihood in the weight update (``1`` = the plain
+            filter; ``< 1`` tempers the over-confident independent-beam likelihood, as
+            GMapping's ``lskip``/``ogain`` do).
+        occupied_threshold: a cell is an obstacle of the distance map when its log-odds is
+            ``> occupied_threshold``.
+        num_iterations: static number of hill-climbing iterations (``0`` = odometry proposal).
+        match_range: static; beams with ``range <= match_range`` are used for matching and
+            weighting, and it sets the local distance window.
+        max_distance: static cap of the distance map (and the distance of endpoints off it), m.
+        resample_threshold: static; resample when ``N_eff < resample_threshold * N``.
+
+    Static fields: ``spec``'s shape and resolution, ``num_iterations``, ``match_range``,
+    ``max_distance``, ``resample_threshold`` (and ``mapping``'s static fields).
+    """
+
+    spec: grid.GridSpec
+    angles: Float[Array, " num_beams"] = eqx.field(converter=_arr)
+    odometry_cov: Float[Array, "3 3"] = eqx.field(converter=_arr)
+    mapping: grid.MappingParams = grid.MappingParams()
+    likelihood: grid.LikelihoodFieldParams = grid.LikelihoodFieldParams()
+    match_step: Float[Array, "3"] = eqx.field(converter=_arr, default=(0.1, 0.1, 0.05))
+    likelihood_scale: Float[Array, ""] = eqx.field(converter=_arr, default=1.0)
+    occupied_threshold: Float[Array, ""] = eqx.field(converter=_arr, default=0.0)
+    num_iterations: int = eqx.field(static=True, default=10)
+    match_range: float = eqx.field(static=True, converter=float, default=8.0)
+    max_distance: float = eqx.field(static=True, converter=float, default=1.0)
+    resample_threshold: float = eqx.field(static=True, converter=float, default=0.5)
+
+    def __check_init__(self):
+        if self.angles.ndim != 1 or self.angles.shape[0] < 1:
+            raise ValueError(f"angles must be 1D (num_beams,), got shape {self.angles.shape}")
+        if self.odometry_cov.shape != (3, 3):
+            raise ValueError(f"odometry_cov must have shape (3, 3), got {self.odometry_cov.shape}")
+        if self.match_step.shape != (3,):
+            raise ValueError(
+                f"match_step must have shape (3,) as (x, y, theta), got {self.match_step.shape}"
+            )
+        check_value("angles", self.angles, np.isfinite, "finite")
+        check_value(
+            "odometry_cov",
+            self.odometry_cov,
+            lambda q: (
+                np.all(np.isfinite(q))
+                and np.allclose(q, q.T, atol=1e-12)
+                and np.linalg.eigvalsh(0.5 * (q + q.T)).min() >= -1e-12 * max(1.0, np.abs(q).max())
+            ),
+            "a finite symmetric positive semi-definite (3, 3) matrix",
+        )
+        check_value("match_step", self.match_step, lambda s: np.all(s > 0), "> 0")
+        check_value("likelihood_scale", self.likelihood_scale, lambda s: s >= 0, ">= 0")
+        if not (isinstance(self.num_iterations, int) and self.num_iterations >= 0):
+            raise ValueError(f"num_iterations must be an int >= 0, got {self.num_iterations!r}")
+        for name in ("match_range", "max_distance"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive finite number, got {v}")
+        if not 0.0 <= self.resample_threshold <= 1.0:
+            raise ValueError(f"resample_threshold must be in [0, 1], got {self.resample_threshold}")
+
+
+class StepInfo(eqx.Module):
+    """Diagnostics of one :func:`step` (arrays only).
+
+    Attributes:
+        n_eff: effective sample size after weighting, before resampling.
+        resampled: whether the set was resampled.
+        log_likelihood: ``(N,)`` ``log p(z | x_i', m_i)`` of each particle's final pose.
+        hits_outside: ``(N,)`` returns of the scan whose endpoint from ``x_i'`` is off the grid
+            (lost by the mapping: the grid is too small).
+    """
+
+    n_eff: Float[Array, ""]
+    resampled: Bool[Array, ""]
+    log_likelihood: Float[Array, " num_particles"]
+    hits_outside: Int[Array, " num_particles"]
+
+
+class FastSlamResult(eqx.Module):
+    """The output of :func:`run` (arrays only, so a plain ``jax.jit`` can return it).
+
+    Attributes:
+        particles: the final particle set.
+        map: ``(H, W)`` log-odds grid of the best (highest-weight) final particle.
+        trajectory: ``(T, 3)`` that particle's path, one pose per scan.
+        best_index: its index.
+        n_eff: ``(T,)`` effective sample size at each scan before resampling.
+        resampled: ``(T,)`` whether each scan resampled.
+        hits_outside: ``(T,)`` the largest number, over the particles, of beam endpoints that
+            would be mapped as occupied (a return within ``mapping.usable_range``) but fall
+            outside the grid at each scan (they are dropped by the mapping).
+        fits: ``all(hits_outside == 0)``: no obstacle was lost off the map's border.
+    """
+
+    particles: ParticleSet
+    map: Float[Array, "rows cols"]
+    trajectory: Float[Array, "num_scans 3"]
+    best_index: Int[Array, ""]
+    n_eff: Float[Array, " num_scans"]
+    resampled: Bool[Array, " num_scans"]
+    hits_outside: Int[Array, " num_scans"]
+    fits: Bool[Array, ""]
+
+
+def _hits_outside(
+    spec: grid.GridSpec, pose: Array, z: Array, angles: Array, mapping: grid.MappingParams
+) -> Array:
+    """Number of returns of the scan (mapped as occupied) whose endpoint is off the grid."""
+    hit = jnp.isfinite(z) & (z >= 0) & (z < mapping.max_range.astype(z.dtype))
+    hit = hit & (z <= mapping.usable_range)
+    r = jnp.where(hit, z, jnp.zeros_like(z))
+    phi = pose[2] + angles
+    e = pose[None, :2] + r[:, None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
+    out = hit & ~grid.in_bounds(spec, grid.world_to_cell(spec, e))
+    return jnp.sum(out.astype(jnp.int32))
+
+
+def match_scan(
+    dist_map: Float[ArrayLike, "rows cols"],
+    spec: grid.GridSpec,
+    pose: Float[ArrayLike, "3"],
+    ranges: Float[ArrayLike, " num_beams"],
+    angles: Float[ArrayLike, " num_beams"],
+    params: grid.LikelihoodFieldParams,
+    *,
+    step: Float[ArrayLike, "3"],
+    num_iterations: int,
+) -> tuple[Float[Array, "3"], Float[Array, ""]]:
+    """Scan matching by fixed-iteration hill climbing on the likelihood field.
+
+    ``s(x) = likelihood_field_log_prob(D, spec, x, z, a, params)``. Each iteration evaluates the
+    current pose and its six neighbours ``x ± δ_k e_k`` (``k`` = x, y, theta) and moves to the best
+    one if it raises ``s``; otherwise ``δ <- δ / 2`` (GMapping's ``ScanMatcher::optimize``). The
+    result never scores below the start: ``s(x*) >= s(x0)``. Derivative-free, so it does not need
+    the piecewise-bilinear field to be smooth; not differentiable (an argmax).
+
+    Args:
+        dist_map: distance map of the grid ``spec`` (:func:`jaxslam.grid.distance_transform`).
+        spec: its grid.
+        pose: start pose ``(x, y, theta)``, world frame.
+        ranges: ranges in metres (non-finite ones are ignored).
+        angles: beam angles, sensor frame.
+        params: the likelihood field model.
+        step: ``(3,)`` first step ``(δx, δy, δθ)``, metres and radians.
+        num_iterations: static number of iterations (``0`` returns the start pose).
+
+    Returns:
+        ``(pose, score)``: the matched pose (theta wrapped) and ``s`` there.
+
+    Example (one map per particle): ``jax.vmap(lambda D, x: match_scan(D, spec, x, z, a, lf,
+    step=s, num_iterations=10))(dist_maps, poses)``.
+
+    Static arguments: ``num_iterations``, ``spec.resolution``, ``spec.shape``.
+    """
+    pose = jnp.asarray(pose)
+    if pose.shape != (3,):
+        raise ValueError(f"pose must have shape (3,) as (x, y, theta), got {pose.shape}")
+    if not jnp.issubdtype(pose.dtype, jnp.floating):
+        pose = pose.astype(jnp.zeros(()).dtype)
+    dtype = pose.dtype
+    step = jnp.asarray(step).astype(dtype)
+    if step.shape != (3,):
+        raise ValueError(f"step must have shape (3,), got {step.shape}")
+    if not (isinstance(num_iterations, int) and num_iterations >= 0):
+        raise ValueError(f"num_iterations must be an int >= 0, got {num_iterations!r}")
+    D = jnp.asarray(dist_map).astype(dtype)
+    score_fn = lambda x: grid.likelihood_field_log_prob(D, spec, x, ranges, angles, params)
+    score0 = score_fn(pose)
+    eye = jnp.eye(3, dtype=dtype)
+
+    def body(carry, _):
+        x, s, d = carry
+        cands = x[None, :] + jnp.concatenate([d[None, :] * eye, -d[None, :] * eye], axis=0)
+        scores = jax.vmap(score_fn)(cands)
+        k = jnp.argmax(scores)
+        better = scores[k] > s
+        x = jnp.where(better, cands[k], x)
+        s = jnp.where(better, scores[k], s)
+        d = jnp.where(better, d, 0.5 * d)
+        return (x, s, d), None
+
+    (x, s, _), _ = jax.lax.scan(body, (pose, score0, step), None, length=num_iterations)
+    return x.at[2].set(geometry.wrap_angle(x[2])), s
+
+
+def _window(spec: grid.GridSpec, params: FastSlamParams) -> tuple[int, int, int]:
+    r = spec.resolution
+    h = int(math.ceil((params.match_range + params.max_distance) / r)) + 1
+    return h, min(2 * h + 1, spec.shape[0]), min(2 * h + 1, spec.shape[1])
+
+
+def local_distance_map(
+    grid_logodds: Float[ArrayLike, "rows cols"],
+    pose: Float[ArrayLike, "3"],
+    params: FastSlamParams,
+) -> tuple[Float[Array, "wrows wcols"], grid.GridSpec]:
+    """The distance map of a window of the grid around ``pose`` and the window's :class:`GridSpec`.
+
+    The window has ``min(2 h + 1, H) x min(2 h + 1, W)`` cells, ``h = ceil((match_range +
+    max_distance) / r) + 1``, centred on the pose's cell and shifted to stay inside the grid;
+    obstacles are cells with log-odds ``> occupied_threshold``.
+
+    Static arguments: those of :class:`FastSlamParams`.
+    """
+    spec = params.spec
+    g = jnp.asarray(grid_logodds)
+    pose = jnp.asarray(pose)
+    h, wh, ww = _window(spec, params)
+    H, W = spec.shape
+    cell = grid.world_to_cell(spec, pose[:2])
+    r0 = jnp.clip(cell[0] - h, 0, H - wh)
+    c0 = jnp.clip(cell[1] - h, 0, W - ww)
+    sub = jax.lax.dynamic_slice(g, (r0, c0), (wh, ww))
+    occ = sub > params.occupied_threshold.astype(sub.dtype)
+    D = grid.distance_transform(
+        occ, resolution=spec.resolution, max_distance=params.max_distance, dtype=g.dtype
+    )
+    corner = jnp.stack([c0, r0]).astype(g.dtype) * spec.resolution
+    local = grid.GridSpec(
+        origin=spec.origin.astype(g.dtype) + corner, resolution=spec.resolution, shape=(wh, ww)
+    )
+    return D, local
+
+
+def _noise_factor(cov: Array) -> Array:
+    """``L`` with ``L Lᵀ = Q`` for a PSD ``Q`` (eigen-decomposition: also for singular ``Q``)."""
+    lam, V = jnp.linalg.eigh(0.5 * (cov + cov.T))
+    return V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
+
+
+def step(
+    particles: ParticleSet,
+    odometry_increment: Float[ArrayLike, "3"],
+    scan: Float[ArrayLike, " num_beams"],
+    *,
+    key: PRNGKey,
+    params: FastSlamParams,
+) -> tuple[ParticleSet, StepInfo]:
+    """One grid-FastSLAM update with the odometry increment ``u`` that ends at the scan ``z``.
+
+    ``x_i' = match(x_i ⊕ (u + w_i))``, ``w_i ~ N(0, Q)``;
+    ``log w_i <- log w_i + λ log p(z | x_i', m_i)`` then normalised; ``m_i <- integrate(m_i, x_i',
+    z)``; trajectory row ``step_index`` ``<- x_i'``; resample when ``N_eff < threshold N``.
+    See the module docstring for the local distance maps. A concrete ``step_index`` past the
+    last trajectory row is a ``ValueError``; under ``jit`` such a row write is dropped (``run``
+    checks the row count before it starts).
+
+    Args:
+        particles: the set (from :func:`init_particles` or a previous step).
+        odometry_increment: ``u = (dx, dy, dtheta)`` in the robot frame, the motion since the
+            previous scan (e.g. ``geometry.between`` of raw odometry poses).
+        scan: ranges in metres, one per beam of ``params.angles`` (non-finite or negative ranges
+            are ignored; readings ``>= mapping.max_range`` are no-returns).
+        key: PRNG key (motion noise and resampling).
+        params: the configuration.
+
+    Returns:
+        ``(particles, info)``.
+
+    The particle axis is vmapped inside; batch independent filters with ``jax.vmap`` over
+    ``(particles, key)``. Static arguments: those of :class:`FastSlamParams`; ``N``, the number of
+    beams and the number of trajectory rows are shapes.
+    """
+    spec = params.spec
+    poses = particles.poses
+    dtype = poses.dtype
+    n = poses.shape[0]
+    u = jnp.asarray(odometry_increment)
+    if u.shape != (3,):
+        raise ValueError(
+            f"odometry_increment must have shape (3,) as (dx, dy, dtheta), got {u.shape}"
+        )
+    u = u.astype(dtype)
+    z = jnp.asarray(scan)
+    if z.shape != params.angles.shape:
+        raise ValueError(
+            f"scan must have one range per beam angle, shape {params.angles.shape}, got {z.shape}"
+        )
+    z = z.astype(dtype)
+    angles = params.angles.astype(dtype)
+    if particles.grids.shape[1:] != spec.shape:
+        raise ValueError(
+            f"particles.grids must have shape (N, {spec.shape[0]}, {spec.shape[1]}) (the spec's), "
+            f"got {particles.grids.shape}"
+        )
+    t0 = concrete(particles.step_index)
+    if t0 is not None and int(t0) >= particles.trajectories.shape[1]:
+        raise ValueError(
+            f"particles.trajectories has {particles.trajectories.shape[1]} rows, all written "
+            f"(step_index {int(t0)}): make the set with a larger init_particles(..., num_scans=)"
+        )
+    k_motion, k_resample = jr.split(key)
+    L = _noise_factor(params.odometry_cov.astype(dtype))
+    w = jr.normal(k_motion, (n, 3), dtype) @ L.T
+    sampled = jax.vmap(models.odometry_motion, in_axes=(0, None, 0))(poses, u, w)
+
+    lf = eqx.tree_at(
+        lambda p: p.max_distance, params.likelihood, jnp.asarray(params.max_distance, dtype)
+    )
+    z_match = jnp.where(z <= params.match_range, z, jnp.full_like(z, jnp.nan))
+
+    def propose(g, x):
+        D, local = local_distance_map(g, x, params)
+        x, s = match_scan(
+            D,
+            local,
+            x,
+            z_match,
+            angles,
+            lf,
+            step=params.match_step,
+            num_iterations=params.num_iterations,
+        )
+        return x, s
+
+    new_poses, loglik = jax.vmap(propose)(particles.grids, sampled)
+    lw = normalize_log_weights(
+        particles.log_weights + params.likelihood_scale.astype(dtype) * loglik
+    )
+    grids = jax.vmap(grid.integrate_scan, in_axes=(0, None, 0, None, None, None))(
+        particles.grids, spec, new_poses, z, angles, params.mapping
+    )
+    t = particles.step_index
+    traj = particles.trajectories.at[:, t].set(new_poses, mode="drop")
+    updated = ParticleSet(
+        poses=new_poses,
+        log_weights=lw,
+        grids=grids,
+        trajectories=traj,
+        step_index=t + 1,
+        num_resamples=particles.num_resamples,
+    )
+    n_eff = effective_sample_size(lw)
+    outside = jax.vmap(lambda x: _hits_outside(spec, x, z, angles, params.mapping))(new_poses)
+    out, did = resample(updated, key=k_resample, threshold=params.resample_threshold)
+    return out, StepInfo(n_eff=n_eff, resampled=did, log_likelihood=loglik, hits_outside=outside)
+
+
+@eqx.filter_jit
+def _run(particles, odometry, scans, key, params):
+    keys = jr.split(key, scans.shape[0])
+
+    def body(p, xs):
+        u, z, k = xs
+        p, info = step(p, u, z, key=k, params=params)
+        return p, (info.n_eff, info.resampled, jnp.max(info.hits_outside))
+
+    final, (n_eff, resampled, outside) = jax.lax.scan(body, particles, (odometry, scans, keys))
+    m, traj, i = best_particle(final)
+    return FastSlamResult(
+        particles=final,
+        map=m,
+        trajectory=traj,
+        best_index=i,
+        n_eff=n_eff,
+        resampled=resampled,
+        hits_outside=outside,
+        fits=jnp.all(outside == 0),
+    )
+
+
+def run(
+    particles: ParticleSet,
+    odometry: Float[ArrayLike, "num_scans 3"],
+    scans: Float[ArrayLike, "num_scans num_beams"],
+    *,
+    key: PRNGKey,
+    params: FastSlamParams,
+    check_extent: bool = True,
+) -> FastSlamResult:
+    """Grid FastSLAM over a log: :func:`step` in a jitted ``lax.scan`` over the scans.
+
+    ``odometry[t]`` is the increment that ends at scan ``t`` (robot frame; for
+    :func:`jaxslam.sim.simulate_laser_run` that is ``run.odometry[t]``, from ``poses[t]`` to
+    ``poses[t + 1]`` where scan ``t`` is taken). The output holds the best final particle's map and
+    its trajectory (one pose per scan).
+
+    Args:
+        particles: initial set (:func:`init_particles` with ``num_scans >= T``).
+        odometry: ``(T, 3)`` increments ``(dx, dy, dtheta)``.
+        scans: ``(T, num_beams)`` ranges in metres. Concrete scans are checked: a NaN or negative
+            range is a ``ValueError`` naming ``scans[t, b]``.
+        key: PRNG key (split once per scan).
+        params: the configuration.
+        check_extent: when the result is concrete (not under an outer ``jit``/``vmap``) and
+            ``result.fits`` is False (a return fell off the grid), raise a ``ValueError`` naming
+            the first such scan and a grid that would fit (from
+            :func:`jaxslam.grid.spec_from_poses` of the estimated trajectory) instead of
+            returning a map that silently lost those obstacles. Under a transformation, read
+            ``result.fits`` / ``result.hits_outside``.
+
+    Example (seeds in parallel): ``jax.vmap(lambda k: run(p0, odo, scans, key=k,
+    params=params))(keys)``.
+
+    Static arguments: those of :class:`FastSlamParams`; all sizes are shapes. Compiled once per
+    set of shapes and static fields (``eqx.filter_jit``).
+    """
+    odometry = jnp.asarray(odometry)
+    scans = jnp.asarray(scans)
+    if scans.ndim != 2 or scans.shape[1:] != params.angles.shape:
+        raise ValueError(
+            f"scans must have shape (num_scans, {params.angles.shape[0]}) (one range per beam "
+            f"angle), got {scans.shape}"
+        )
+    if odometry.shape != (scans.shape[0], 3):
+        raise ValueError(
+            f"odometry must have shape ({scans.shape[0]}, 3) (one increment per scan), "
+            f"got {odometry.shape}"
+        )
+    for name, a in (("odometry", odometry), ("scans", scans)):
+        v = concrete(a)
+        if v is None:
+            continue
+        bad = ~np.isfinite(v) | ((v < 0) if name == "scans" else False)
+        if np.any(bad):
+            t, b = (int(i) for i in np.argwhere(bad)[0])
+            what = "finite ranges >= 0 (metres)" if name == "scans" else "finite increments"
+            raise ValueError(f"{name} must hold {what}, got {name}[{t}, {b}] = {v[t, b]!r}")
+    rows = particles.trajectories.shape[1]
+    t0 = concrete(particles.step_index)
+    start = 0 if t0 is None else int(t0)
+    if start + scans.shape[0] > rows:
+        raise ValueError(
+            f"particles.trajectories has {rows} rows but step_index {start} + {scans.shape[0]} "
+            f"scans need {start + scans.shape[0]}: make the set with init_particles(..., "
+            f"num_scans={start + scans.shape[0]})"
+        )
+    result = _run(particles, odometry, scans, key, params)
+    ok = concrete(result.fits)
+    if check_extent and ok is not None and not bool(ok):
+        traj = np.asarray(result.trajectory[start : start + scans.shape[0]])
+        t_bad = int(np.argmax(np.asarray(result.hits_outside) > 0))
+        reach = params.mapping.usable_range
+        fix = grid.spec_from_poses(
+            traj, resolution=params.spec.resolution, max_range=reach, margin=1.0
+        )
+        raise ValueError(
+            f"params.spec: the grid is too small: {int(result.hits_outside[t_bad])} returns of "
+            f"scans[{t_bad}] fall outside its bounds "
+            f"{np.round(np.asarray(params.spec.bounds()), 3).tolist()} m and would be lost; "
+            f"e.g. spec_from_poses(trajectory, resolution={params.spec.resolution:g}, "
+            f"max_range={reach:g}, margin=1.0) gives origin {np.asarray(fix.origin).tolist()} "
+            f"and shape {fix.shape}; or pass check_extent=False and read result.fits"
+        )
+    return result

@@ -1,0 +1,389 @@
+"""Tests of grid FastSLAM (jaxslam.fastslam) on the simulated laser room and the Intel raw log."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.random as jr
+import numpy as np
+import pytest
+import scipy.ndimage
+from helpers import tree_allclose
+
+from jaxslam import fastslam, geometry, grid, io, metrics, sim
+
+RES = 0.1
+SPEC = grid.GridSpec(origin=np.array([-0.5, -0.5]), resolution=RES, shape=(90, 110))
+
+
+@pytest.fixture(scope="module")
+def laser_run():
+    return sim.simulate_laser_run(sim.default_laser_config(), key=jr.key(7))
+
+
+@pytest.fixture(scope="module")
+def true_map(laser_run):
+    """``grid.build_map`` of the whole simulated run at the true poses (the oracle map)."""
+    run = laser_run
+    mapping = grid.MappingParams(max_range=run.max_range, usable_range=8.0)
+    return grid.build_map(SPEC, run.poses[1:], run.scans, run.beam_angles, mapping)
+
+
+def _params(run, **kw):
+    mapping = grid.MappingParams(max_range=run.max_range, usable_range=8.0)
+    lf = grid.LikelihoodFieldParams(sigma_hit=0.05, max_range=run.max_range)
+    kw.setdefault("odometry_cov", run.odometry_cov)
+    return fastslam.FastSlamParams(
+        spec=SPEC, angles=run.beam_angles, mapping=mapping, likelihood=lf, **kw
+    )
+
+
+def _dead_reckon(x0, increments):
+    def body(x, u):
+        x = geometry.compose(x, u)
+        return x, x
+
+    return jax.lax.scan(body, x0, increments)[1]
+
+
+# --------------------------------------------------------------------------- reduction
+
+
+def test_one_particle_exact_odometry_equals_known_pose_mapping(laser_run, true_map):
+    """One particle, exact increments, zero noise, odometry proposal == grid.build_map."""
+    run = laser_run
+    params = _params(run, odometry_cov=jnp.zeros((3, 3)), num_iterations=0)
+    T = run.scans.shape[0]
+    p0 = fastslam.init_particles(1, run.poses[0], SPEC, T)
+    res = fastslam.run(p0, run.increments, run.scans, key=jr.key(1), params=params)
+    ref = true_map
+    np.testing.assert_allclose(res.trajectory, run.poses[1:], atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(res.map), np.asarray(ref))
+    assert int(res.particles.num_resamples) == 0  # N_eff = 1 >= 1/2
+    assert float(jnp.abs(ref).max()) > 0.5  # the map is not trivially empty
+    assert int(res.particles.step_index) == T
+
+
+# --------------------------------------------------------------------------- proposal
+
+
+def test_scan_matched_proposal_corrects_odometry_error(laser_run):
+    """A 0.01 rad/step heading bias: odometry-only drifts metres, matching stays within cm."""
+    run = laser_run
+    T = run.scans.shape[0]
+    odo = run.odometry + jnp.array([[0.0, 0.0, 0.01]])
+    dead = _dead_reckon(run.poses[0], odo)
+    err_dead = float(jnp.linalg.norm(dead[-1, :2] - run.poses[-1, :2]))
+    errs = {}
+    # The odometry proposal with one particle (compiled already by the reduction test) and the
+    # scan-matched proposal with four.
+    for it, n in ((0, 1), (10, 4)):
+        params = _params(run, num_iterations=it, match_step=(0.05, 0.05, 0.02))
+        p0 = fastslam.init_particles(n, run.poses[0], SPEC, T)
+        # The drifting odometry-only path maps walls off the grid: read `fits` instead of failing.
+        res = fastslam.run(p0, odo, run.scans, key=jr.key(3), params=params, check_extent=False)
+        assert not np.any(np.isnan(np.asarray(res.trajectory)))
+        assert bool(res.fits) == (it > 0)
+        errs[it] = np.linalg.norm(np.asarray(res.trajectory[:, :2] - run.poses[1:, :2]), axis=1)
+    assert err_dead > 2.0  # the injected error matters
+    assert errs[0][-1] > 1.0  # odometry sampling alone does not fix it
+    assert errs[10][-1] < 0.25 and errs[10].max() < 0.3
+    assert errs[10][-1] < 0.1 * err_dead
+
+
+def test_match_scan_recovers_offset_and_never_worsens(laser_run, true_map):
+    run = laser_run
+    m = true_map
+    D = grid.distance_transform(m > 0, resolution=RES, max_distance=1.0)
+    lf = grid.LikelihoodFieldParams(sigma_hit=0.05, max_range=run.max_range, max_distance=1.0)
+    t = 60
+    truth = run.poses[t + 1]
+    start = truth + jnp.array([0.15, -0.1, 0.05])
+    x, s = fastslam.match_scan(
+        D,
+        SPEC,
+        start,
+        run.scans[t],
+        run.beam_angles,
+        lf,
+        step=jnp.array([0.05, 0.05, 0.02]),
+        num_iterations=20,
+    )
+    s0 = grid.likelihood_field_log_prob(D, SPEC, start, run.scans[t], run.beam_angles, lf)
+    s_direct = grid.likelihood_field_log_prob(D, SPEC, x, run.scans[t], run.beam_angles, lf)
+    np.testing.assert_allclose(s, s_direct, rtol=1e-10)
+    assert float(s) > float(s0)
+    assert float(jnp.linalg.norm(x[:2] - truth[:2])) < 0.05
+    assert abs(float(geometry.angle_diff(x[2], truth[2]))) < 0.02
+    x0, s0b = fastslam.match_scan(
+        D, SPEC, start, run.scans[t], run.beam_angles, lf, step=jnp.ones(3), num_iterations=0
+    )
+    np.testing.assert_allclose(x0, start)
+    np.testing.assert_allclose(s0b, s0)
+
+
+def test_local_distance_map_matches_scipy_edt_inside_window(laser_run, true_map):
+    run = laser_run
+    m = true_map
+    params = _params(run, match_range=2.0, max_distance=0.5)
+    pose = jnp.array([4.0, 3.0, 0.3])
+    D, local = fastslam.local_distance_map(m, pose, params)
+    h = int(np.ceil((2.0 + 0.5) / RES)) + 1
+    assert D.shape == (2 * h + 1, 2 * h + 1)
+    c0, r0 = np.round((np.asarray(local.origin) - np.asarray(SPEC.origin)) / RES).astype(int)
+    cell = np.asarray(grid.world_to_cell(SPEC, pose[:2]))
+    assert (r0, c0) == (cell[0] - h, cell[1] - h)  # centred (this pose is far from the border)
+    occ = np.asarray(m) > 0
+    full = np.minimum(scipy.ndimage.distance_transform_edt(~occ) * RES, 0.5)
+    win = full[r0 : r0 + D.shape[0], c0 : c0 + D.shape[1]]
+    k = 5  # cells nearer than max_distance to the window's border may miss obstacles outside it
+    np.testing.assert_allclose(np.asarray(D)[k:-k, k:-k], win[k:-k, k:-k], atol=1e-12)
+    # A pose near the grid's corner: the window is shifted to stay inside the grid.
+    D2, local2 = fastslam.local_distance_map(m, jnp.array([-0.4, -0.4, 0.0]), params)
+    np.testing.assert_allclose(local2.origin, SPEC.origin)
+    sub = full[: D2.shape[0], : D2.shape[1]]  # the grid's border is the window's: exact there
+    np.testing.assert_allclose(np.asarray(D2)[:-k, :-k], sub[:-k, :-k], atol=1e-12)
+
+
+# --------------------------------------------------------------------------- resampling
+
+
+def _np_systematic(w, u):
+    """Probabilistic Robotics Table 4.4, written as a loop (the oracle)."""
+    n = len(w)
+    out, c, i = [], w[0], 0
+    for m in range(n):
+        U = (u + m) / n
+        while U > c and i < n - 1:
+            i += 1
+            c += w[i]
+        out.append(i)
+    return np.array(out)
+
+
+@pytest.mark.parametrize("n", [1, 7, 50])
+def test_systematic_resample_counts_and_oracle(n, getkey):
+    for _ in range(5):
+        lw = 3.0 * jr.normal(getkey(), (n,))
+        key = getkey()
+        idx = np.asarray(fastslam.systematic_resample(lw, key=key))
+        w = np.exp(np.asarray(lw) - np.logaddexp.reduce(np.asarray(lw)))
+        counts = np.bincount(idx, minlength=n)
+        assert idx.shape == (n,) and counts.sum() == n
+        assert np.all(np.abs(counts - n * w) < 1.0 + 1e-9)
+        u = float(jr.uniform(key, (), jnp.float64))
+        np.testing.assert_array_equal(idx, _np_systematic(w, u))
+        assert np.all(np.diff(idx) >= 0)
+
+
+def test_effective_sample_size_closed_form(getkey):
+    lw = jr.normal(getkey(), (9,)) + 100.0  # unnormalised, large offset
+    w = np.exp(np.asarray(lw) - np.logaddexp.reduce(np.asarray(lw)))
+    np.testing.assert_allclose(fastslam.effective_sample_size(lw), 1.0 / np.sum(w**2), rtol=1e-12)
+    np.testing.assert_allclose(fastslam.effective_sample_size(jnp.zeros(6)), 6.0, rtol=1e-12)
+
+
+def _labelled_set(log_weights):
+    """Particle ``i`` has pose ``(i, 0, 0)``, grid filled with ``i``, trajectory rows ``i``."""
+    n = log_weights.shape[0]
+    lab = jnp.arange(n, dtype=jnp.float64)
+    return fastslam.ParticleSet(
+        poses=jnp.stack([lab, jnp.zeros(n), jnp.zeros(n)], axis=1),
+        log_weights=log_weights,
+        grids=jnp.broadcast_to(lab[:, None, None], (n, 3, 4)),
+        trajectories=jnp.broadcast_to(lab[:, None, None], (n, 5, 3)),
+        step_index=jnp.asarray(2, jnp.int32),
+        num_resamples=jnp.asarray(0, jnp.int32),
+    )
+
+
+def test_resample_duplicates_heavy_particles_and_gathers_everything(getkey):
+    n = 8
+    lw = jnp.log(jnp.array([0.01, 0.01, 0.9, 0.01, 0.01, 0.04, 0.01, 0.01]))
+    ps = _labelled_set(lw)
+    out, did = fastslam.resample(ps, key=getkey())
+    assert bool(did)
+    assert out.poses.shape == ps.poses.shape and out.grids.shape == ps.grids.shape
+    lab = np.asarray(out.poses[:, 0]).astype(int)
+    assert np.sum(lab == 2) >= 7  # N w = 7.2, within ±1
+    np.testing.assert_array_equal(np.asarray(out.grids[:, 0, 0]), lab)
+    np.testing.assert_array_equal(np.asarray(out.trajectories[:, -1, 0]), lab)
+    np.testing.assert_allclose(out.log_weights, np.full(n, -np.log(n)))
+    assert int(out.num_resamples) == 1 and int(out.step_index) == 2
+
+
+def test_resample_is_noop_when_neff_at_least_half(getkey):
+    n = 10
+    ok = np.full(n, 0.1)
+    ok[0], ok[1] = 0.19, 0.01  # N_eff = 1 / (8 * 0.01 + 0.0361 + 0.0001) = 8.6 >= N/2
+    bad = np.array([0.05] * 9 + [0.55])  # N_eff = 1 / (9 * 0.0025 + 0.3025) = 3.08 < N/2
+    assert 1 / np.sum(ok**2) >= n / 2 > 1 / np.sum(bad**2)
+    ps = _labelled_set(jnp.log(jnp.asarray(ok)))
+    out, did = fastslam.resample(ps, key=getkey())
+    assert not bool(did)
+    assert tree_allclose(out, ps, rtol=0, atol=0)
+    # Exactly at the threshold N_eff = N/2 (two equal weights, N = 4): still no resampling.
+    half = _labelled_set(jnp.log(jnp.array([0.5, 0.5, 0.0, 0.0]) + 1e-300))
+    np.testing.assert_allclose(fastslam.effective_sample_size(half.log_weights), 2.0, rtol=1e-12)
+    assert not bool(fastslam.resample(half, key=getkey())[1])
+    out_bad, did_bad = fastslam.resample(_labelled_set(jnp.log(jnp.asarray(bad))), key=getkey())
+    assert bool(did_bad) and int(out_bad.num_resamples) == 1
+
+
+# --------------------------------------------------------------------------- transforms
+
+
+def test_step_jit_once_and_vmap_over_filters(laser_run, getkey):
+    run = laser_run
+    params = _params(run, num_iterations=3)
+    p0 = fastslam.init_particles(3, run.poses[0], SPEC, 4)
+    step = jax.jit(
+        eqx.debug.assert_max_traces(
+            lambda p, u, z, k: fastslam.step(p, u, z, key=k, params=params), max_traces=1
+        )
+    )
+    k2 = jr.split(getkey(), 2)
+    loops = []
+    for b in range(2):
+        p, keys = p0, jr.split(k2[b], 4)  # run splits its key the same way
+        for t in range(4):
+            p, info = step(p, run.odometry[t], run.scans[t], keys[t])
+            assert info.log_likelihood.shape == (3,)
+            assert bool(jnp.all(jnp.isfinite(info.log_likelihood)))
+        assert int(p.step_index) == 4
+        np.testing.assert_allclose(jax.nn.logsumexp(p.log_weights), 0.0, atol=1e-12)
+        loops.append(p)
+    # jit(vmap(run)) over two seeds equals the two step-by-step loops.
+    f = lambda k: fastslam.run(p0, run.odometry[:4], run.scans[:4], key=k, params=params)
+    batched = jax.jit(jax.vmap(f))(k2)
+    for b in range(2):
+        np.testing.assert_allclose(
+            batched.particles.trajectories[b], loops[b].trajectories, atol=1e-9
+        )
+        np.testing.assert_allclose(batched.particles.grids[b], loops[b].grids, atol=1e-9)
+        np.testing.assert_allclose(
+            batched.particles.log_weights[b], loops[b].log_weights, atol=1e-9
+        )
+        i = int(jnp.argmax(loops[b].log_weights))
+        np.testing.assert_allclose(batched.trajectory[b], loops[b].trajectories[i], atol=1e-9)
+
+
+def test_float32_run(laser_run):
+    run = laser_run
+    params = _params(run, num_iterations=3)
+    p0 = fastslam.init_particles(2, run.poses[0].astype(jnp.float32), SPEC, 5)
+    res = fastslam.run(p0, run.odometry[:5], run.scans[:5], key=jr.key(0), params=params)
+    assert res.map.dtype == jnp.float32 and res.trajectory.dtype == jnp.float32
+    assert bool(jnp.all(jnp.isfinite(res.trajectory)))
+    np.testing.assert_allclose(res.trajectory, run.poses[1:6], atol=0.1)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_bad_input_is_a_clear_error(laser_run):
+    run = laser_run
+    params = _params(run)
+    p0 = fastslam.init_particles(2, run.poses[0], SPEC, 5)
+    bad = run.scans[:5].at[2, 4].set(jnp.nan)
+    with pytest.raises(ValueError, match=r"scans\[2, 4\]"):
+        fastslam.run(p0, run.odometry[:5], bad, key=jr.key(0), params=params)
+    with pytest.raises(ValueError, match=r"scans\[1, 0\]"):
+        fastslam.run(
+            p0, run.odometry[:5], run.scans[:5].at[1, 0].set(-1.0), key=jr.key(0), params=params
+        )
+    with pytest.raises(ValueError, match="one range per beam"):
+        fastslam.run(p0, run.odometry[:5], run.scans[:5, :-1], key=jr.key(0), params=params)
+    # (under --jaxtyping-packages the signature check raises a TypeError first)
+    with pytest.raises((ValueError, TypeError), match="odometry"):
+        fastslam.run(p0, run.odometry[:4], run.scans[:5], key=jr.key(0), params=params)
+    with pytest.raises(ValueError, match="num_scans=6"):
+        fastslam.run(p0, run.odometry[:6], run.scans[:6], key=jr.key(0), params=params)
+    full = eqx.tree_at(lambda p: p.step_index, p0, jnp.asarray(5, jnp.int32))
+    with pytest.raises(ValueError, match="rows, all written"):
+        fastslam.step(full, run.odometry[0], run.scans[0], key=jr.key(0), params=params)
+    with pytest.raises(ValueError, match="odometry_cov"):
+        _params(run, odometry_cov=-jnp.eye(3))
+    with pytest.raises(ValueError, match="num_particles"):
+        fastslam.init_particles(0, run.poses[0], SPEC, 5)
+    with pytest.raises(ValueError, match="threshold"):
+        fastslam.resample(p0, key=jr.key(0), threshold=2.0)
+
+
+# --------------------------------------------------------------------------- real data
+
+
+@pytest.mark.slow
+def test_intel_raw_prefix_against_gmapping(datasets):
+    """First 150 scans of Intel raw, 10 particles at 10 cm. Measured (seeds 0-3): relation error
+    to GMapping's matched poses 0.066-0.086 m / 0.62-0.83 deg (odometry: 0.62 m / 15.3 deg)."""
+    d = datasets / "laser"
+    log = io.read_carmen(d / "intel-mrpt-raw.log.gz")
+    gm = io.read_gfs_matches(d / "intel-mrpt-raw_gfs_matches.txt")
+    S, fr = 150, log.front
+    odo_pose = jnp.asarray(fr.odom_pose[:S])
+    prev = jnp.concatenate([odo_pose[:1], odo_pose[:-1]], axis=0)
+    inc = jax.vmap(geometry.between)(prev, odo_pose)  # increment ending at each scan (0 first)
+    spec = grid.spec_from_poses(fr.odom_pose[:S], resolution=0.1, max_range=10.0, margin=2.0)
+    r_max = float(fr.max_range[0])
+    params = fastslam.FastSlamParams(
+        spec=spec,
+        angles=fr.angles[0],
+        odometry_cov=np.diag([0.02, 0.02, 0.01]) ** 2,
+        mapping=grid.MappingParams(max_range=r_max, usable_range=10.0),
+        likelihood=grid.LikelihoodFieldParams(sigma_hit=0.1, max_range=r_max),
+        num_iterations=10,
+        match_range=8.0,
+        max_distance=1.0,
+        likelihood_scale=0.1,
+    )
+    p0 = fastslam.init_particles(10, odo_pose[0], spec, S)
+    res = fastslam.run(p0, inc, fr.ranges[:S], key=jr.key(0), params=params)
+    traj = np.asarray(res.trajectory)
+    assert np.all(np.isfinite(traj)) and np.all(np.isfinite(np.asarray(res.map)))
+    sel = gm.raw_index < S
+    ri, ref = gm.raw_index[sel], jnp.asarray(gm.pose[sel])
+    assert len(ri) == 6
+    rel = jax.vmap(geometry.between)(ref[:-1], ref[1:])
+    i, j = jnp.asarray(ri[:-1]), jnp.asarray(ri[1:])
+    e = metrics.relation_error(jnp.asarray(traj), i, j, rel)
+    e_odo = metrics.relation_error(odo_pose, i, j, rel)
+    print(
+        f"intel prefix relation error: {float(e.translation_mean):.3f} m "
+        f"{np.degrees(float(e.rotation_mean)):.2f} deg (odometry "
+        f"{float(e_odo.translation_mean):.3f} m {np.degrees(float(e_odo.rotation_mean)):.2f} deg)"
+    )
+    assert float(e.translation_mean) < 0.12
+    assert np.degrees(float(e.rotation_mean)) < 1.5
+    assert float(e.translation_mean) < 0.25 * float(e_odo.translation_mean)
+
+
+def test_grid_too_small_fails_clearly_or_reports(laser_run):
+    """Returns falling off a too-small grid: a ValueError naming the scan, or ``fits = False``
+    with per-scan counts equal to a NumPy count of the endpoints outside the bounds."""
+    run = laser_run
+    small = grid.GridSpec(origin=np.array([-0.5, -0.5]), resolution=RES, shape=(40, 60))
+    params = fastslam.FastSlamParams(
+        spec=small,
+        angles=run.beam_angles,
+        odometry_cov=jnp.zeros((3, 3)),
+        mapping=grid.MappingParams(max_range=run.max_range, usable_range=8.0),
+        num_iterations=0,
+    )
+    T = 6
+    p0 = fastslam.init_particles(1, run.poses[0], small, T)
+    args = (p0, run.increments[:T], run.scans[:T])
+    with pytest.raises(ValueError, match=r"too small: \d+ returns of scans\[0\]"):
+        fastslam.run(*args, key=jr.key(0), params=params)
+    res = fastslam.run(*args, key=jr.key(0), params=params, check_extent=False)
+    assert not bool(res.fits)
+    P, Z, A = (
+        np.asarray(run.poses[1 : T + 1]),
+        np.asarray(run.scans[:T]),
+        np.asarray(run.beam_angles),
+    )
+    ex = P[:, :1] + Z * np.cos(P[:, 2:] + A)
+    ey = P[:, 1:2] + Z * np.sin(P[:, 2:] + A)
+    outside = (ex < -0.5) | (ex >= 5.5) | (ey < -0.5) | (ey >= 3.5)
+    expected = np.sum(outside & (Z < float(run.max_range)), axis=1)
+    assert expected[0] > 0
+    np.testing.assert_array_equal(np.asarray(res.hits_outside), expected)
