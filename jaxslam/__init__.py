@@ -1,7 +1,8 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
 Sub-namespaces: ``geometry``, ``models``, ``filters`` (KF/EKF, localization, EKF-SLAM, data
-association, smoother), ``graph`` (pose graphs; ``graph.sparse``), ``grid`` (occupancy grids), ``fastslam`` (grid FastSLAM),
+association, smoother), ``graph`` (pose graphs; ``graph.sparse``), ``grid`` (occupancy
+grids), ``fastslam`` (grid FastSLAM),
 ``fitting``, ``montecarlo``, ``sim``, ``io``, ``metrics``, the toolbox (``deadreckoning``,
 ``planning``, ``localization``, ``estimation``, ``alignment``, ``features``, ``topology``),
 ``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
