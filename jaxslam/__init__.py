@@ -1,11 +1,10 @@
 """jaxslam: differentiable, vmap-able estimation for mobile robots, in JAX.
 
 Sub-namespaces: ``geometry``, ``models``, ``filters`` (KF/EKF, localization, EKF-SLAM, data
-association, smoother), ``graph`` (pose graphs; ``graph.sparse``), ``grid`` (occupancy
-grids), ``fastslam`` (grid FastSLAM),
-``fitting``, ``montecarlo``, ``sim``, ``io``, ``metrics``, the toolbox (``deadreckoning``,
-``planning``, ``localization``, ``estimation``, ``alignment``, ``features``, ``topology``),
-``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
+association, smoother), ``graph`` (pose graphs; ``graph.sparse``), ``grid`` (occupancy grids),
+``fastslam`` (grid FastSLAM), ``fitting``, ``montecarlo``, ``sim``, ``io``, ``metrics``, the
+toolbox (``deadreckoning``, ``planning``, ``localization``, ``estimation``, ``alignment``,
+``features``, ``topology``), ``plot`` (imported lazily: it pulls in matplotlib) and ``cli``.
 
 float64: jaxslam never flips ``jax_enable_x64`` on import. Call :func:`enable_x64` (or set
 ``JAX_ENABLE_X64=1``) before creating arrays when you need double precision; the CLI does so.
