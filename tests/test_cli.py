@@ -280,3 +280,27 @@ def test_posegraph_rejects_3d_and_landmark_inputs(tmp_path, capsys):
     capsys.readouterr()
     assert main(["posegraph", str(sim_out / "run.txt"), "--out", str(tmp_path / "o2")]) == 1
     assert "landmark" in capsys.readouterr().err
+
+
+def test_fastslam_on_a_prefix_of_the_intel_raw_log(datasets, tmp_path, capsys):
+    log = datasets / "laser" / "intel-mrpt-raw.log.gz"
+    out = tmp_path / "f"
+    rc = main(["fastslam", str(log), "--out", str(out), "--particles", "4", "--resolution", "0.2",
+               "--max-range", "8", "--scans", "40", "--json"])  # fmt: skip
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = last_json(cap.out)
+    for key in ("scans", "particles", "seconds", "seconds_per_scan", "compile_seconds",
+                "resamples", "peak_memory_mb"):  # fmt: skip
+        assert key in res
+    assert res["scans"] == 40 and res["particles"] == 4
+    traj = io.read_tum(out / "trajectory.tum")
+    assert traj.pose.shape == (40, 3) and np.all(np.isfinite(traj.pose))
+    from jaxslam import grid
+
+    m = grid.read_map_server(out / "map.yaml")
+    assert m.resolution == pytest.approx(0.2)
+    occ = np.asarray(m.occupancy)
+    assert (occ == 100).sum() > 50 and (occ == 0).sum() > 500  # walls and free space were mapped
+    assert (out / "map.png").stat().st_size > 0
+    assert "fastslam" in cap.err  # progress on stderr

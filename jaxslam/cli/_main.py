@@ -11,9 +11,9 @@ from ._common import EXIT_DATA, EXIT_OK, EXIT_USAGE, Command, Context, UsageErro
 
 
 def _commands() -> list[Command]:
-    from . import _demo, _ekfslam, _inspect, _montecarlo, _posegraph, _simulate
+    from . import _demo, _ekfslam, _fastslam, _inspect, _montecarlo, _posegraph, _simulate
 
-    modules = (_demo, _ekfslam, _inspect, _montecarlo, _posegraph, _simulate)
+    modules = (_demo, _ekfslam, _fastslam, _inspect, _montecarlo, _posegraph, _simulate)
     return [m.COMMAND for m in modules]
 
 
