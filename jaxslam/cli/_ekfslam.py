@@ -226,7 +226,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "landmarks": int(seen.sum()),
         "seconds": seconds,
         "compile_seconds": compile_s,
-        "nis_mean": float(nis_all.sum() / max(2 * nup_all.sum(), 1)) * 2.0,
+        # mean NIS per applied update (a 2-D innovation: 2 when the noise model is right)
+        "nis_mean": float(nis_all.sum()) / max(int(nup_all.sum()), 1),
         "updates": int(nup_all.sum()),
         "dropped": int(state.num_dropped),
     }
