@@ -13,7 +13,7 @@ import jax.random as jr
 import numpy as np
 import pytest
 
-from jaxslam import montecarlo as mc, sim
+from jaxslam import filters, montecarlo as mc, sim
 
 CFG = dataclasses.replace(sim.default_landmark_config(), num_steps=30)
 
@@ -94,7 +94,7 @@ SHARDED = textwrap.dedent(
     import jax
     jax.config.update("jax_enable_x64", True)
     import jax.random as jr, numpy as np
-    from jaxslam import montecarlo as mc, sim
+    from jaxslam import filters, montecarlo as mc, sim
     assert len(jax.devices()) == 2, jax.devices()
     cfg = dataclasses.replace(sim.default_landmark_config(), num_steps=20)
     f = lambda k: mc.localization_run(cfg, k)
@@ -123,11 +123,73 @@ def test_sharded_over_two_cpu_devices_equals_unsharded(tmp_path):
     np.testing.assert_allclose(r["rmse2"], r["rmse1"], rtol=1e-9)
 
 
+SLAM_CFG = dataclasses.replace(sim.default_landmark_config(), num_steps=40)
+SLAM_L = 2 * SLAM_CFG.landmarks.shape[0]
+
+
+@pytest.fixture(scope="module")
+def slam_nn_batch():
+    """20 EKF-SLAM runs with hidden ids (nearest-neighbour association), one compiled vmap; also
+    returns the raw filter decisions so the host scorer can check the in-JAX one."""
+    from jaxslam.montecarlo._ekfslam import _ekfslam_run_full
+
+    def one(k):
+        stats, res, run = _ekfslam_run_full(
+            SLAM_CFG, k, association="nn", max_landmarks=None, q_scale=1.0, r_scale=1.0,
+            divergence_nees=1e4,
+        )  # fmt: skip
+        return stats, (res.slot, res.event, run.true_ids, run.valid)
+
+    return jax.jit(jax.vmap(one))(jr.split(jr.key(3), 20))
+
+
+def test_ekfslam_association_score_matches_host_scorer(slam_nn_batch):
+    stats, (slot, event, true_ids, valid) = slam_nn_batch
+    # the in-JAX association score equals the host scorer (filters.association_errors)
+    for r in range(20):
+        host = filters.association_errors(slot[r], event[r], true_ids[r], valid[r], SLAM_L)
+        assert int(stats.association_errors[r]) == host.wrong + host.duplicates
+    wrong, dup, owner = mc.association_counts(
+        slot[0], event[0], true_ids[0], valid[0], SLAM_L, SLAM_CFG.landmarks.shape[0]
+    )
+    host = filters.association_errors(slot[0], event[0], true_ids[0], valid[0], SLAM_L)
+    assert (int(wrong), int(dup)) == (host.wrong, host.duplicates)
+    np.testing.assert_array_equal(np.asarray(owner), host.slot_truth)
+    assert int(np.sum(np.asarray(stats.association_errors) > 0)) > 0  # the check is not vacuous
+    # a synthetic sequence with one wrong update and one duplicate (slot 1 re-created for id 0)
+    slot = jnp.array([[0, 1], [1, 0], [2, -1]])
+    event = jnp.array([[2, 2], [1, 1], [2, 0]])  # init, init | update, update | init, padded
+    true = jnp.array([[0, 1], [0, 0], [0, -1]])
+    valid = jnp.array([[True, True], [True, True], [True, False]])
+    w, d, _ = mc.association_counts(slot, event, true, valid, 4, 3)
+    host = filters.association_errors(slot, event, true, valid, 4)
+    assert (int(w), int(d)) == (host.wrong, host.duplicates) == (1, 1)
+
+
+def test_ekfslam_runs_consistent_and_failures_flagged(slam_nn_batch):
+    stats, _ = slam_nn_batch
+    errs = np.asarray(stats.association_errors)
+    # every association error is a failure; otherwise the runs here are finite and not diverged
+    np.testing.assert_array_equal(np.asarray(stats.failed), errs > 0)
+    s = mc.summarize(stats)
+    assert int(s.num_association_failures) == int(np.sum(errs > 0)) < 20
+    # the runs with correct association are χ²-consistent (pose NEES ~ 3 on average, NIS ~ 2)
+    assert abs(float(jnp.mean(s.nees_mean)) - 3.0) < 0.75
+    assert 0.85 <= float(s.nees_in_band_fraction) <= 1.0
+    assert abs(float(jnp.mean(s.nis_mean)) - 2.0) < 0.3
+    # map error over initialised slots: a few sensor σ's (σ_r = 0.1 m), not metres
+    ok = ~np.asarray(stats.failed)
+    assert 0.0 < float(np.median(np.asarray(stats.landmark_rmse)[ok])) < 0.3
+    with pytest.raises(ValueError, match="association"):
+        mc.ekfslam_run(SLAM_CFG, jr.key(0), association="psychic")
+
+
 @pytest.mark.slow
-def test_cli_montecarlo_float32(tmp_path):
+def test_cli_montecarlo_ekfslam_float32(tmp_path):
     p = subprocess.run(
-        [sys.executable, "-m", "jaxslam", "montecarlo", "--runs", "16", "--steps", "15",
-         "--chunk", "8", "--float32", "--out", str(tmp_path / "mc"), "--json"],
+        [sys.executable, "-m", "jaxslam", "montecarlo", "--estimator", "ekfslam",
+         "--association", "nn", "--runs", "16", "--steps", "15", "--chunk", "8", "--float32",
+         "--out", str(tmp_path / "mc"), "--json"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
@@ -136,6 +198,8 @@ def test_cli_montecarlo_float32(tmp_path):
                 "nees_mean", "nees_in_band_fraction", "failures"):  # fmt: skip
         assert key in res
     assert res["runs"] == 16 and res["steps"] == 15 and res["dtype"] == "float32"
-    assert res["failures"] == 0 and 1.0 < res["nees_mean"] < 6.0
+    assert res["estimator"] == "ekfslam" and res["association"] == "nn"
+    assert 0 <= res["association_failures"] <= res["failures"] < 16
+    assert 1.0 < res["nees_mean"] < 6.0 and res["landmark_rmse_mean_m"] < 0.5
     assert json.loads((tmp_path / "mc" / "summary.json").read_text())["runs"] == 16
     assert (tmp_path / "mc" / "nees.png").stat().st_size > 0

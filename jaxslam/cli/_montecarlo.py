@@ -12,12 +12,16 @@ from typing import Any
 from ._common import Command, Context, UsageError, to_jsonable
 from ._scenario import add_scenario_arguments, scenario_config
 
-ESTIMATORS = ("localization",)
+ESTIMATORS = ("localization", "ekfslam")
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--estimator", choices=ESTIMATORS, default="localization",
-                   help="estimator to evaluate (EKF localization on the known map)")  # fmt: skip
+                   help="estimator to evaluate: EKF localization on the known map, or EKF-SLAM "
+                   "(default localization)")  # fmt: skip
+    p.add_argument("--association", choices=("known", "nn", "jcbb"), default="known",
+                   help="ekfslam data association: known ids, or ids hidden and nearest "
+                   "neighbour / JCBB (default known)")  # fmt: skip
     p.add_argument("--runs", type=int, default=1000, help="number of seeded runs (default 1000)")
     p.add_argument("--chunk", type=int, default=None,
                    help="runs per vmap chunk (bounds memory; default: min(runs, 500))")  # fmt: skip
@@ -30,6 +34,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     if args.runs < 1:
         raise UsageError(f"--runs must be >= 1, got {args.runs}")
+    if args.association != "known" and args.estimator != "ekfslam":
+        raise UsageError("--association applies only to --estimator ekfslam")
+    if args.motion != "odometry" and args.estimator == "ekfslam":
+        raise UsageError("--estimator ekfslam uses odometry increments (--motion odometry)")
     if args.chunk is not None and args.chunk < 1:
         raise UsageError(f"--chunk must be >= 1, got {args.chunk}")
     import jax
@@ -49,12 +57,16 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
 
     config = dataclasses.replace(config, num_steps=base.num_steps)
     chunk = args.chunk if args.chunk is not None else min(args.runs, 500)
-    fn = montecarlo.batch_fn(
-        lambda k: montecarlo.localization_run(config, k, motion=args.motion), chunk_size=chunk
-    )
+    if args.estimator == "ekfslam":
+        run_fn = lambda k: montecarlo.ekfslam_run(config, k, association=args.association)
+    else:
+        run_fn = lambda k: montecarlo.localization_run(config, k, motion=args.motion)
+    fn = montecarlo.batch_fn(run_fn, chunk_size=chunk)
     keys = jr.split(jr.key(args.seed), args.runs)
     ctx.log(
-        f"montecarlo: {args.runs} runs x {config.num_steps} steps of {args.estimator} "
+        f"montecarlo: {args.runs} runs x {config.num_steps} steps of {args.estimator}"
+        + (f" ({args.association} association)" if args.estimator == "ekfslam" else "")
+        + " "
         f"({'float32' if args.float32 else 'float64'}, chunks of {chunk}, "
         f"{len(jax.devices())} device(s))"
     )
@@ -95,6 +107,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
 
     result = {
         "estimator": args.estimator,
+        "association": args.association if args.estimator == "ekfslam" else None,
         "runs": int(args.runs),
         "steps": int(config.num_steps),
         "dtype": "float32" if args.float32 else "float64",
@@ -108,7 +121,11 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "nees_steps_in_band_fraction": float(s.nees_steps_in_band),
         "nis_mean": float(np.mean(np.asarray(s.nis_mean))),
         "position_rmse_mean_m": float(np.mean(np.asarray(stats.position_rmse))),
+        "landmark_rmse_mean_m": (
+            float(np.mean(np.asarray(stats.landmark_rmse))) if args.estimator == "ekfslam" else None
+        ),
         "failures": int(s.num_failures),
+        "association_failures": int(s.num_association_failures),
         "figures": [f1.name, f2.name],
     }
     ctx.path("summary.json").write_text(

@@ -1,6 +1,7 @@
 """Batched Monte Carlo evaluation: thousands of seeded runs in one vmap, chunked, and sharded over
 devices with ``jax.sharding``."""
 
+from ._ekfslam import association_counts as association_counts, ekfslam_run as ekfslam_run
 from ._evaluate import (
     RunStats as RunStats,
     Summary as Summary,
@@ -10,4 +11,13 @@ from ._evaluate import (
     summarize as summarize,
 )
 
-__all__ = ["RunStats", "Summary", "batch_fn", "localization_run", "run_batch", "summarize"]
+__all__ = [
+    "RunStats",
+    "Summary",
+    "association_counts",
+    "batch_fn",
+    "ekfslam_run",
+    "localization_run",
+    "run_batch",
+    "summarize",
+]

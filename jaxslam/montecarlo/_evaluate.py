@@ -32,7 +32,10 @@ class RunStats(eqx.Module):
     position_rmse: Float[Array, ""]
     heading_rmse: Float[Array, ""]
     log_likelihood: Float[Array, ""]
-    failed: Bool[Array, ""]  # non-finite estimate, covariance not PD, or divergence
+    failed: Bool[Array, ""]  # non-finite estimate, covariance not PD, divergence (or, for
+    #                          EKF-SLAM, a data-association error)
+    landmark_rmse: Float[Array, ""]  # EKF-SLAM: map error over initialised slots (0: known map)
+    association_errors: Int[Array, ""]  # EKF-SLAM: wrong updates + duplicates (0: known ids)
 
 
 class Summary(eqx.Module):
@@ -45,6 +48,7 @@ class Summary(eqx.Module):
     nees_in_band_fraction: Float[Array, ""]  # fraction of (run, step) pairs with NEES in χ²_3 95 %
     nis_mean: Float[Array, " num_steps"]  # average per-update NIS per step (expected 2)
     num_failures: Int[Array, ""]
+    num_association_failures: Int[Array, ""]  # runs with at least one data-association error
 
 
 def _safe_nees(x_true, x_est, P) -> Array:
@@ -112,6 +116,8 @@ def localization_run(
         heading_rmse=head,
         log_likelihood=ll,
         failed=failed,
+        landmark_rmse=jnp.zeros((), dtype),
+        association_errors=jnp.zeros((), jnp.int32),
     )
 
 
@@ -218,4 +224,5 @@ def summarize(stats: RunStats, *, alpha: float = 0.05) -> Summary:
         nees_in_band_fraction=pair_frac.astype(nees.dtype),
         nis_mean=nis_mean,
         num_failures=jnp.sum(stats.failed).astype(jnp.int32),
+        num_association_failures=jnp.sum(stats.association_errors > 0).astype(jnp.int32),
     )
