@@ -160,6 +160,24 @@ def test_observation_noise_statistics_correlated_R():
     assert np.all(np.abs(z[:, :3, 1]) <= np.pi)
 
 
+def test_negative_noisy_range_is_no_return():
+    # a landmark 0.05 m away with σ_r = 0.1 m: about 31 % of draws would be negative ranges
+    lms = jnp.array([[0.55, 0.2], [3.0, 0.2]])
+    x = jnp.array([0.5, 0.2, 0.0])
+    R = jnp.diag(jnp.array([0.01, 1e-4]))
+    keys = jr.split(jr.key(4), 400)
+    obs = jax.vmap(
+        lambda k: sim.observe_landmarks(
+            x, lms, key=k, R=R, max_range=10.0, fov=2 * np.pi, max_obs=2
+        )
+    )(keys)
+    near = np.asarray(obs.valid[:, 0])
+    assert 0.15 < 1.0 - near.mean() < 0.5  # those draws became padding …
+    assert np.all(np.asarray(obs.z[:, :, 0]) >= 0.0)  # … and no negative range reaches a filter
+    assert np.all(np.asarray(obs.z)[~near, 0] == 0.0)
+    assert np.all(np.asarray(obs.valid[:, 1]))  # the far landmark is unaffected
+
+
 def _visible_oracle(pose, lms, max_range, fov):
     d = lms - pose[:2]
     r = np.hypot(d[:, 0], d[:, 1])

@@ -53,7 +53,8 @@ def observe_landmarks(
     ``z = [r + n_r, wrap(b + n_b)]``, ``(n_r, n_b) = chol(R) ε ~ N(0, R)``; then, with probability
     ``outlier_prob``, its ``z`` is replaced by clutter ``[U(0, max_range), U(-fov/2, fov/2)]``
     (``outlier = True``; ``true_ids`` still names the landmark the slot was for). The noisy range
-    is not clipped (it can leave ``[0, max_range]``; it is exactly Gaussian).
+    is not clipped (it can exceed ``max_range``; it is exactly Gaussian), but a slot whose noisy
+    range is negative (a landmark within a few σ of the sensor) becomes padding: no return.
 
     Args:
         pose: robot pose ``(x, y, theta)`` in the world frame.
@@ -110,6 +111,9 @@ def observe_landmarks(
         axis=-1,
     )
     z = jnp.where(outlier[:, None], clutter, z)
+    # a negative noisy range is no return (a sensor reports none); never hand it to a filter
+    valid = valid & (z[:, 0] >= 0)
+    outlier = outlier & valid
     z = jnp.where(valid[:, None], z, jnp.zeros_like(z))
     true_ids = jnp.where(valid, idx.astype(jnp.int32), -1)
     ids = true_ids if known_ids else jnp.full_like(true_ids, -1)
