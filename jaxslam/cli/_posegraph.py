@@ -4,8 +4,12 @@ sparse Gauss-Newton or Levenberg-Marquardt (:func:`jaxslam.graph.solve_sparse`);
 
 F is CONVENTIONS.md's error (½ Σ ‖L · Logmap(between(z, between(x_i, x_j)))‖² over the file's
 edges, gtsam's convention, no prior); the gauge is fixed during the solve by gtsam's prior on the
-first pose. Landmark factors and robust kernels are not supported yet (a clear error); 3D files
-are read by the library but not solved (a clear error).
+first pose. ``--robust KIND:THRESHOLD`` (huber|cauchy|gemanmcclure|dcs) puts gtsam's
+``noiseModel.Robust`` kernel on every edge (:class:`jaxslam.graph.Robust`); ``--json`` then adds
+``final_robust_cost`` (Σ ρ over the edges at the optimum) and ``init_robust_cost``. Every solver
+step is logged on stderr (step, iteration, cost, λ, accepted; ``--quiet`` silences it). Landmark
+factors are not supported yet (a clear error); 3D files are read by the library but not solved (a
+clear error).
 """
 
 from __future__ import annotations
@@ -18,6 +22,33 @@ from typing import Any
 from ._common import Command, Context, UsageError
 
 
+def _robust_arg(spec: str):
+    """argparse type of ``--robust``: a bad spec is a usage error (exit 2) naming the spec."""
+    from ..graph._robust import parse_robust
+
+    try:
+        return parse_robust(spec)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+class _StepLog:
+    """The solver's per-step progress callback (one object for the process, so repeated runs
+    with equal options reuse the compiled solve); writes to the current run's context."""
+
+    def __init__(self):
+        self.ctx: Context | None = None
+
+    def __call__(self, p) -> None:
+        if self.ctx is not None:
+            mark = "accepted" if p.accepted else "rejected"
+            self.ctx.log(f"posegraph: step {p.step} iteration {p.iteration} cost {p.cost:.10g} "
+                         f"(trial {p.trial_cost:.10g}) lambda {p.lam:.3g} {mark}")  # fmt: skip
+
+
+_STEP_LOG = _StepLog()
+
+
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", choices=("lm", "gn"), default="lm", help="default lm")
     p.add_argument("--init", choices=("odometry", "lago"), default="odometry",
@@ -26,6 +57,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--linear", choices=("direct", "pcg"), default="direct",
                    help="linear solver: host sparse direct (default) or PCG")  # fmt: skip
     p.add_argument("--max-steps", type=int, default=100, help="maximum solver steps (default 100)")
+    p.add_argument("--robust", type=_robust_arg, default=None, metavar="KIND:THRESHOLD",
+                   help="robust kernel on every edge: KIND huber|cauchy|gemanmcclure|dcs, "
+                        "THRESHOLD > 0 (whitened units), e.g. huber:1.0; default none")  # fmt: skip
     p.add_argument("--plot", action="store_true", help="also write graph.png")
 
 
@@ -75,12 +109,22 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
             f"{initial_error:.10g}, after --init {args.init} {init_error:.10g}")  # fmt: skip
     pattern = graph.sparse.BlockPattern(g.i, g.j, G.num_poses)
 
+    robust = args.robust
+    if robust is not None:
+        ctx.log(f"posegraph: robust kernel {robust} on every edge")
+
     def solve(p0):
         return graph.solve_sparse(G, p0, solver=args.solver, linear=args.linear,
-                                  max_steps=args.max_steps, pattern=pattern)  # fmt: skip
+                                  max_steps=args.max_steps, pattern=pattern, robust=robust,
+                                  progress=_STEP_LOG)  # fmt: skip
 
+    # the first run (compile + solve) logs every step; the timed rerun is silent
     t0 = time.perf_counter()
-    jax.block_until_ready(solve(poses0))
+    _STEP_LOG.ctx = ctx
+    try:
+        jax.block_until_ready(solve(poses0))
+    finally:
+        _STEP_LOG.ctx = None
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     sol = jax.block_until_ready(solve(poses0))
@@ -88,6 +132,9 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     compile_s = max(first - solve_s, 0.0)
     poses = np.asarray(sol.poses, dtype=np.float64)
     io.write_g2o(ctx.path("optimized.g2o"), g, poses=poses)
+    if robust is not None:
+        ctx.log(f"posegraph: robust cost {float(sol.initial_robust_cost):.10g} -> "
+                f"{float(sol.final_robust_cost):.10g} ({robust})")  # fmt: skip
     ctx.log(f"posegraph: {args.solver} F {float(sol.final_error):.10g} after "
             f"{int(sol.num_accepted_steps)} iterations ({int(sol.num_steps)} steps), "
             f"converged={bool(sol.converged)}; wrote {ctx.path('optimized.g2o')}")  # fmt: skip
@@ -104,7 +151,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         ax.set_title(f"{path.name}: F {initial_error:.4g} → {float(sol.final_error):.6g} "
                      f"({args.solver}, {int(sol.num_accepted_steps)} iterations)")  # fmt: skip
         plot.save(fig, ctx.path("graph.png"))
-    return {
+    result = {
         "input": str(path),
         "poses": int(g.num_poses),
         "edges": int(g.num_edges),
@@ -120,7 +167,12 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "status": int(sol.status),
         "compile_seconds": compile_s,
         "solve_seconds": solve_s,
+        "robust": None if robust is None else str(robust),
     }
+    if robust is not None:
+        result["init_robust_cost"] = float(sol.initial_robust_cost)
+        result["final_robust_cost"] = float(sol.final_robust_cost)
+    return result
 
 
 COMMAND = Command(

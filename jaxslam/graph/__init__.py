@@ -12,22 +12,39 @@ from ._init import (
     lago_orientations as lago_orientations,
     spanning_tree_initialize as spanning_tree_initialize,
 )
+from ._marginals import marginals as marginals
 from ._relax import RelaxationResult as RelaxationResult, relax as relax
-from ._residuals import edge_residuals as edge_residuals, error as error
+from ._residuals import (
+    edge_residuals as edge_residuals,
+    error as error,
+    robust_cost as robust_cost,
+)
+from ._robust import KINDS as ROBUST_KINDS, Robust as Robust, parse_robust as parse_robust
 from ._solve import PRIOR_SIGMAS as PRIOR_SIGMAS, GraphSolution as GraphSolution, solve as solve
-from ._sparse_solve import solve_sparse as solve_sparse
+from ._sparse_solve import (
+    SolveProgress as SolveProgress,
+    print_progress as print_progress,
+    solve_sparse as solve_sparse,
+)
 
 __all__ = [
     "PRIOR_SIGMAS",
     "GraphSolution",
     "PoseGraph",
+    "ROBUST_KINDS",
     "RelaxationResult",
+    "Robust",
+    "SolveProgress",
     "edge_residuals",
     "error",
     "from_io",
     "lago_initialize",
     "lago_orientations",
+    "marginals",
+    "parse_robust",
+    "print_progress",
     "relax",
+    "robust_cost",
     "solve",
     "solve_sparse",
     "spanning_tree_initialize",

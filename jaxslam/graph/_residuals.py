@@ -9,6 +9,7 @@ from jaxtyping import Array, Float
 from .. import geometry
 from .._types import Scalar
 from ._graph import PoseGraph
+from ._robust import Robust
 
 
 def _check_poses(poses: Array, graph: PoseGraph) -> Array:
@@ -57,3 +58,23 @@ def error(graph: PoseGraph, poses: Float[Array, "num_poses 3"]) -> Scalar:
     """
     r = edge_residuals(graph, poses)
     return 0.5 * jnp.sum(r * r)
+
+
+def robust_cost(
+    graph: PoseGraph, poses: Float[Array, "num_poses 3"], robust: Robust | None = None
+) -> Scalar:
+    """The robust error ``Σ_e ρ(‖r_e‖)`` over the real edges (gtsam's
+    ``NonlinearFactorGraph.error`` when every between-factor has the noise model
+    ``noiseModel.Robust(kernel, Gaussian(L))``); ``robust=None`` gives F (``ρ(e) = e²/2``).
+
+    ``robust`` is a :class:`Robust` kernel (static). No prior term. Differentiable in ``poses``
+    and ``graph.z``/``graph.sqrt_info`` (also at ``r_e = 0``).
+    Batch: ``jax.vmap(lambda g, p: robust_cost(g, p, kernel))(graphs, poses)``.
+    """
+    if robust is None:
+        return error(graph, poses)
+    if not isinstance(robust, Robust):
+        raise TypeError(f"robust: expected a graph.Robust or None, got {type(robust).__name__}")
+    r = edge_residuals(graph, poses)
+    rho = robust.loss_sq(jnp.sum(r * r, axis=-1))
+    return jnp.sum(jnp.where(graph.mask, rho, jnp.zeros_like(rho)))

@@ -13,7 +13,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .. import geometry
 from .._types import Scalar
 from ._graph import PoseGraph
-from ._residuals import _check_poses, edge_residuals, error
+from ._residuals import _check_poses, edge_residuals, error, robust_cost
+from ._robust import Robust
 
 #: gtsam's benchmark protocol for the gauge: a prior on the first pose with these standard
 #: deviations ``(σx, σy, σθ)`` (variances 1e-6, 1e-6, 1e-8).
@@ -32,6 +33,11 @@ class GraphSolution(eqx.Module):
         status: the ``optimistix.RESULTS`` code (0 = successful; e.g. max steps reached or a
             failed linear solve otherwise) — compare with ``optx.RESULTS.successful._value``.
         converged: ``status == 0`` and a finite final error.
+        initial_robust_cost, final_robust_cost: the robust error ``Σ_e ρ(‖r_e‖)`` at ``poses0``
+            and at ``poses`` (:func:`graph.robust_cost`, no prior) for the solve's ``robust``
+            kernel; equal to ``initial_error``/``final_error`` when the solve had none. Filled
+            by :func:`solve` and :func:`solve_sparse` (``None`` only for a solution built
+            elsewhere without them).
     """
 
     poses: Float[Array, "num_poses 3"]
@@ -41,6 +47,8 @@ class GraphSolution(eqx.Module):
     num_accepted_steps: Int[Array, ""]
     status: Int[Array, ""]
     converged: Bool[Array, ""]
+    initial_robust_cost: Scalar | None = None
+    final_robust_cost: Scalar | None = None
 
 
 class _Args(eqx.Module):
@@ -48,12 +56,17 @@ class _Args(eqx.Module):
     anchor: Float[Array, "3"]
     prior_weight: Float[Array, "3"]
     poses0: Float[Array, "num_poses 3"]
+    robust: Robust | None = eqx.field(static=True, default=None)
 
 
 def _residual_fn(poses, args: _Args):
     """Residual pytree: whitened edges, the gauge prior on pose 0, and pad poses held fixed."""
     g = args.graph
     r_edges = edge_residuals(g, poses)
+    if args.robust is not None:
+        # √(2ρ(e)/e²)·r: its ½‖·‖² is exactly ρ(e) (smooth at e = 0, see graph.Robust.ratio_sq)
+        s = jnp.sum(r_edges * r_edges, axis=-1)
+        r_edges = r_edges * jnp.sqrt(args.robust.ratio_sq(s))[:, None]
     r_prior = args.prior_weight * geometry.log(geometry.between(args.anchor, poses[0]))
     pad = ~g.pose_mask[:, None]
     r_pad = jnp.where(pad, poses - args.poses0, jnp.zeros_like(poses))
@@ -89,6 +102,7 @@ def solve(
     prior_sigmas: tuple[float, float, float] = PRIOR_SIGMAS,
     adjoint: optx.AbstractAdjoint = optx.ImplicitAdjoint(),
     throw: bool = False,
+    robust: Robust | None = None,
 ) -> GraphSolution:
     """Minimise the pose-graph error F from ``poses0`` with optimistix Gauss-Newton / LM.
 
@@ -101,6 +115,16 @@ def solve(
     on output). Termination: optimistix's Cauchy test — the step and the residual change are
     both below ``atol + rtol·|·|`` elementwise.
 
+    Robust kernels: with ``robust=Robust(kind, k)`` every edge's cost ``½‖r_e‖²`` becomes
+    ``ρ(‖r_e‖)`` (gtsam's ``noiseModel.Robust`` on the whitened residual; the gauge prior and
+    pad poses are never robustified), so the minimised objective is ``Σ_e ρ(‖r_e‖) + ½‖W
+    Logmap(…)‖²``, gtsam's robust graph error. To stay a least-squares problem that optimistix
+    solves (and differentiates) as is, each edge residual is scaled by ``√(2ρ(e)/e²)`` — its
+    ``½‖·‖²`` is exactly ``ρ(e)`` — rather than reweighted by IRLS with frozen weights: the
+    objective, its stationary points and so the optimum are gtsam's, the iterates differ (the
+    Jacobian includes the kernel's derivative). :func:`solve_sparse` does gtsam's IRLS itself.
+    ``robust=None`` (default) is the plain Gaussian solve, unchanged.
+
     Dense: the Jacobian is materialised, (3E+3+3P) × 3P — for small/medium graphs. The seam
     for a sparse path is ``linear_solver``: any ``lineax.AbstractLinearSolver``; it receives a
     matrix-free operator (``FunctionLinearOperator``) whose input is the (P, 3) pose pytree and
@@ -112,7 +136,7 @@ def solve(
     linear solve) unless another ``adjoint`` is given.
 
     Static (recompile on change): ``solver``, ``rtol``, ``atol``, ``max_steps``,
-    ``linear_solver``, ``prior_sigmas``, ``adjoint``, ``throw`` and the shapes.
+    ``linear_solver``, ``prior_sigmas``, ``adjoint``, ``throw``, ``robust`` and the shapes.
     Batch: ``jax.vmap(lambda g, p: solve(g, p))(graphs, poses0)`` (equal padded sizes).
 
     Args:
@@ -130,6 +154,7 @@ def solve(
         prior_sigmas: standard deviations of the gauge prior (metres, metres, radians).
         adjoint: optimistix adjoint for differentiation.
         throw: raise on failure (keep ``False`` under ``vmap``: status is per problem).
+        robust: a :class:`Robust` kernel for every edge, or ``None`` (Gaussian edges).
 
     Returns:
         A :class:`GraphSolution`.
@@ -142,12 +167,15 @@ def solve(
     dtype = poses0.dtype
     rtol = _default_tol(dtype) if rtol is None else rtol
     atol = _default_tol(dtype) if atol is None else atol
+    if robust is not None and not isinstance(robust, Robust):
+        raise TypeError(f"robust: expected a graph.Robust or None, got {type(robust).__name__}")
     optimiser = _make_solver(solver, rtol, atol, linear_solver)
     args = _Args(
         graph=graph,
         anchor=poses0[0],
         prior_weight=1.0 / jnp.asarray(prior_sigmas, dtype=dtype),
         poses0=poses0,
+        robust=robust,
     )
     sol = optx.least_squares(
         _residual_fn,
@@ -172,4 +200,6 @@ def solve(
         num_accepted_steps=jnp.asarray(accepted),
         status=status,
         converged=(status == 0) & jnp.isfinite(final),
+        initial_robust_cost=robust_cost(graph, poses0, robust),
+        final_robust_cost=robust_cost(graph, poses, robust),
     )

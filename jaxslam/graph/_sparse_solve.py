@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+import sys
+from collections.abc import Callable
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -13,7 +15,8 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .. import geometry
 from ._graph import PoseGraph
-from ._residuals import _check_poses, error
+from ._residuals import _check_poses, error, robust_cost
+from ._robust import Robust
 from ._solve import PRIOR_SIGMAS, GraphSolution
 from ._sparse import (
     BlockPattern,
@@ -46,6 +49,54 @@ _edge_jacobians = jax.vmap(jax.jacfwd(_edge_residual, argnums=(0, 1)))
 _edge_residuals = jax.vmap(_edge_residual)
 
 
+class SolveProgress(NamedTuple):
+    """One step of :func:`solve_sparse`, as passed to its ``progress`` callback (host values).
+
+    Fields:
+        step: 1-based count of linear solves so far (accepted and rejected steps).
+        iteration: accepted steps so far, this one included (gtsam's iterations).
+        cost: the minimised objective after this step's decision (F, or the robust cost with
+            ``robust``, plus the gauge prior's ½‖W·Logmap‖²).
+        trial_cost: the objective at this step's trial point (``inf``/``nan`` if it failed).
+        lam: the LM damping λ this step was solved with (0 for GN).
+        accepted: whether the step was accepted.
+    """
+
+    step: int
+    iteration: int
+    cost: float
+    trial_cost: float
+    lam: float
+    accepted: bool
+
+
+def print_progress(p: SolveProgress, file=None) -> None:
+    """The default ``progress=True`` printer: one line per step on ``file`` (stderr)."""
+    mark = "accepted" if p.accepted else "rejected"
+    print(
+        f"step {p.step:3d}  iteration {p.iteration:3d}  cost {p.cost:.10g}  "
+        f"trial {p.trial_cost:.10g}  lambda {p.lam:.3g}  {mark}",
+        file=sys.stderr if file is None else file,
+        flush=True,
+    )
+
+
+def _progress_host(fn):
+    def cb(step, iteration, cost, trial, lam, accepted):
+        fn(
+            SolveProgress(
+                step=int(step),
+                iteration=int(iteration),
+                cost=float(cost),
+                trial_cost=float(trial),
+                lam=float(lam),
+                accepted=bool(accepted),
+            )
+        )
+
+    return cb
+
+
 class _State(eqx.Module):
     poses: Array
     cost: Array  # F plus the prior term, at ``poses``
@@ -70,6 +121,8 @@ def _solve_impl(
     linear: str,
     pcg_rtol: float | None,
     pcg_max_steps: int,
+    robust: Robust | None = None,
+    progress: Callable[[SolveProgress], None] | None = None,
 ) -> GraphSolution:
     dt = poses0.dtype
     c = lambda v: jnp.asarray(v, dt)
@@ -88,12 +141,22 @@ def _solve_impl(
             c(0.0),
         )
         rp = prior_residual(poses[0])
-        return 0.5 * jnp.sum(r * r) + 0.5 * jnp.sum(rp * rp)
+        if robust is None:
+            return 0.5 * jnp.sum(r * r) + 0.5 * jnp.sum(rp * rp)
+        rho = robust.loss_sq(jnp.sum(r * r, axis=-1))  # masked edges: ρ(0) = 0
+        return jnp.sum(rho) + 0.5 * jnp.sum(rp * rp)
 
     def linearise(poses):
         xi, xj = poses[graph.i], poses[graph.j]
         r = _edge_residuals(xi, xj, graph.z, graph.sqrt_info)
         J_i, J_j = _edge_jacobians(xi, xj, graph.z, graph.sqrt_info)
+        if robust is not None:
+            # gtsam's Robust::WhitenSystem: scale the whitened edge by √w(‖r‖) (IRLS weights at
+            # the linearisation point; masked edges are dropped by normal_equations anyway)
+            sw = jnp.sqrt(robust.weight_sq(jnp.sum(r * r, axis=-1)))
+            r = r * sw[:, None]
+            J_i = J_i * sw[:, None, None]
+            J_j = J_j * sw[:, None, None]
         H, g = normal_equations(pattern, r, J_i, J_j, graph.mask)
         H, g = add_prior(H, g, 0, prior_residual(poses[0]), jax.jacfwd(prior_residual)(poses[0]))
         # pad poses: identity block, zero gradient, so their step is exactly zero
@@ -141,6 +204,17 @@ def _solve_impl(
             converged = (accept & (actual <= tol)) | (~accept & negligible)
             done = converged | ~accept
             status = jnp.where(converged, _SUCCESS, jnp.where(ok, _DIVERGED, _SINGULAR))
+        if progress is not None:
+            jax.debug.callback(
+                _progress_host(progress),
+                s.num_steps + 1,
+                s.num_accepted + accept.astype(jnp.int32),
+                jnp.where(accept, new_cost, s.cost),
+                new_cost,
+                s.lam if solver == "lm" else jnp.zeros_like(s.lam),
+                accept,
+                ordered=True,
+            )
         return _State(
             poses=jnp.where(accept, new, s.poses),
             cost=jnp.where(accept, new_cost, s.cost),
@@ -173,6 +247,8 @@ def _solve_impl(
         num_accepted_steps=out.num_accepted,
         status=status,
         converged=(status == _SUCCESS) & jnp.isfinite(final),
+        initial_robust_cost=robust_cost(graph, poses0, robust),
+        final_robust_cost=robust_cost(graph, out.poses, robust),
     )
 
 
@@ -184,6 +260,8 @@ _solve_jit = jax.jit(
         "linear",
         "pcg_rtol",
         "pcg_max_steps",
+        "robust",
+        "progress",
     ),
 )
 
@@ -206,6 +284,8 @@ def solve_sparse(
     pcg_rtol: float | None = None,
     pcg_max_steps: int = 5000,
     pattern: BlockPattern | None = None,
+    robust: Robust | None = None,
+    progress: bool | Callable[[SolveProgress], None] = False,
 ) -> GraphSolution:
     """Minimise the pose-graph error F by sparse Gauss-Newton or Levenberg-Marquardt (gtsam-like).
 
@@ -232,6 +312,18 @@ def solve_sparse(
     actual and predicted changes are both below that (already at the optimum). The whole loop
     is one ``lax.while_loop`` under ``jit`` (the host solve runs through ``pure_callback``).
 
+    Robust kernels: ``robust=Robust(kind, k)`` replaces every edge's ``½‖r_e‖²`` by ``ρ(‖r_e‖)``
+    exactly as gtsam's ``noiseModel.Robust``: each linearisation scales the whitened edge
+    residual and Jacobian by ``√w(‖r_e‖)`` (IRLS, weights at the linearisation point), and the
+    cost that LM accepts/rejects on and the convergence test use is ``Σ_e ρ(‖r_e‖)`` plus the
+    (never robustified) gauge prior. ``robust=None`` (default) is the Gaussian solve, unchanged.
+
+    Progress: ``progress=True`` prints one line per step on stderr (:func:`print_progress`);
+    a callable receives a :class:`SolveProgress` per step instead. It runs through an ordered
+    ``jax.debug.callback`` inside the compiled loop (a host round trip per step; meant for one
+    problem: under ``vmap`` it fires per problem and keeps firing for finished problems until the
+    whole batch stops). ``False`` (default) compiles no callback at all.
+
     Never raises on values (``throw=False`` behaviour): ``status`` is an ``optimistix.RESULTS``
     code — 0 converged, ``nonlinear_max_steps_reached`` (``max_steps`` steps, accepted and
     rejected, without convergence), ``nonlinear_divergence`` (LM: λ passed 1e5; GN: the step
@@ -242,11 +334,11 @@ def solve_sparse(
 
     Not differentiable (a while loop with host solves); use :func:`graph.solve` for gradients.
     Static (recompile on change): ``solver``, ``linear``, ``pcg_rtol``, ``pcg_max_steps``,
-    ``pattern`` and the shapes; ``max_steps``, ``rtol``, ``atol``, ``prior_sigmas`` and
-    ``lambda_initial`` are traced (no recompile). The
-    pattern is built on the host from ``graph.i``/``graph.j``, so call it with concrete arrays,
-    or pass ``pattern=sparse.BlockPattern(i, j, num_poses)`` to call it under ``jit``/``vmap``
-    (every graph in a batch must then have those edge indices):
+    ``pattern``, ``robust``, ``progress`` and the shapes; ``max_steps``, ``rtol``, ``atol``,
+    ``prior_sigmas`` and ``lambda_initial`` are traced (no recompile). The pattern is built on
+    the host from ``graph.i``/``graph.j``, so call it with concrete arrays, or pass
+    ``pattern=sparse.BlockPattern(i, j, num_poses)`` to call it under ``jit``/``vmap`` (every
+    graph in a batch must then have those edge indices):
     ``jax.vmap(lambda g, p: solve_sparse(g, p, pattern=pat))(graphs, poses0)``.
 
     Args:
@@ -263,6 +355,9 @@ def solve_sparse(
             iteration cap, for ``linear="pcg"``.
         pattern: the :class:`sparse.BlockPattern` of ``(graph.i, graph.j, num_poses)``;
             ``None`` builds it (needs concrete ``graph.i``/``graph.j``).
+        robust: a :class:`Robust` kernel for every edge, or ``None`` (Gaussian edges).
+        progress: ``False``, ``True`` (print each step to stderr) or a callable taking a
+            :class:`SolveProgress` (a new callable object recompiles; reuse one).
 
     Returns:
         A :class:`GraphSolution`: ``num_accepted_steps`` are gtsam's iterations,
@@ -290,6 +385,16 @@ def solve_sparse(
         raise ValueError(f"pcg_max_steps: expected a positive int, got {pcg_max_steps!r}")
     if len(prior_sigmas) != 3 or not all(float(s) > 0 for s in prior_sigmas):
         raise ValueError(f"prior_sigmas: expected three positive values, got {prior_sigmas}")
+    if robust is not None and not isinstance(robust, Robust):
+        raise TypeError(f"robust: expected a graph.Robust or None, got {type(robust).__name__}")
+    if progress is True:
+        progress_fn = print_progress
+    elif progress is False or progress is None:
+        progress_fn = None
+    elif callable(progress):
+        progress_fn = progress
+    else:
+        raise TypeError(f"progress: expected a bool or a callable, got {type(progress).__name__}")
     if pattern is None:
         if _is_traced(graph.i) or _is_traced(graph.j):
             raise ValueError(
@@ -323,4 +428,6 @@ def solve_sparse(
         linear=linear,
         pcg_rtol=None if pcg_rtol is None else float(pcg_rtol),
         pcg_max_steps=int(pcg_max_steps),
+        robust=robust,
+        progress=progress_fn,
     )
