@@ -90,3 +90,52 @@ def test_posegraph_bad_robust_spec_is_a_usage_error(ring_file, tmp_path, capsys,
     err = capsys.readouterr().err
     assert rc == 2
     assert "--robust" in err and msg in err and spec in err
+
+
+def test_posegraph_with_landmarks_matches_gtsam(tmp_path, capsys):
+    """A simulated load2D run (odometry + bearing-range sightings): joint LM over poses and
+    landmarks from the file's start and from the EKF-SLAM estimate, against gtsam LM."""
+    import gtsam
+
+    from jaxslam import io
+
+    sim_out = tmp_path / "sim"
+    assert main(["simulate", "--out", str(sim_out), "--steps", "40", "--quiet"]) == 0
+    run = sim_out / "run.txt"
+    results = {}
+    for init in ("odometry", "ekfslam"):
+        out = tmp_path / init
+        rc = main(["posegraph", str(run), "--out", str(out), "--json", "--quiet", "--init", init])
+        cap = capsys.readouterr()
+        assert rc == 0, cap.err
+        results[init] = res = _last_json(cap.out)
+        assert res["landmarks"] > 0 and res["sightings"] > 0 and res["converged"]
+        assert res["final_error"] < res["init_error"]
+        back = io.read_g2o(out / "optimized.g2o")  # vertices + pose-pose edges
+        assert back.num_poses == res["poses"] and back.num_landmarks == res["landmarks"]
+    # gtsam: load2D graph, prior on the first pose as the solver's gauge, LM from the file start
+    fg, values = gtsam.load2D(str(run))
+    fg.add(gtsam.PriorFactorPose2(0, values.atPose2(0), gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([1e-3, 1e-3, 1e-4]))))  # fmt: skip
+    assert results["odometry"]["initial_error"] == pytest.approx(
+        fg.error(values), rel=1e-9
+    )  # the prior is zero at the file's values
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-12)
+    params.setAbsoluteErrorTol(1e-12)
+    opt = gtsam.LevenbergMarquardtOptimizer(fg, values, params).optimize()
+    f_gtsam = fg.error(opt)
+    for init in ("odometry", "ekfslam"):
+        assert results[init]["final_error"] == pytest.approx(f_gtsam, rel=1e-4)
+
+
+def test_posegraph_landmark_option_errors(ring_file, tmp_path, capsys):
+    assert main(["posegraph", str(ring_file[0]), "--out", str(tmp_path / "c"), "--init",
+                 "ekfslam"]) == 2  # fmt: skip
+    assert "needs landmark sightings" in capsys.readouterr().err
+    sim_out = tmp_path / "sim"
+    assert main(["simulate", "--out", str(sim_out), "--steps", "5", "--quiet"]) == 0
+    run = str(sim_out / "run.txt")
+    assert main(["posegraph", run, "--out", str(tmp_path / "a"), "--init", "lago"]) == 2
+    assert main(["posegraph", run, "--out", str(tmp_path / "b"), "--robust", "huber:1"]) == 2
+    capsys.readouterr()

@@ -7,9 +7,18 @@ edges, gtsam's convention, no prior); the gauge is fixed during the solve by gts
 first pose. ``--robust KIND:THRESHOLD`` (huber|cauchy|gemanmcclure|dcs) puts gtsam's
 ``noiseModel.Robust`` kernel on every edge (:class:`jaxslam.graph.Robust`); ``--json`` then adds
 ``final_robust_cost`` (Σ ρ over the edges at the optimum) and ``init_robust_cost``. Every solver
-step is logged on stderr (step, iteration, cost, λ, accepted; ``--quiet`` silences it). Landmark
-factors are not supported yet (a clear error); 3D files are read by the library but not solved (a
-clear error).
+step is logged on stderr (step, iteration, cost, λ, accepted; ``--quiet`` silences it).
+
+Files with range-bearing landmark sightings (gtsam load2D ``BR`` lines, e.g. Victoria Park) are
+solved jointly over poses and landmarks (:func:`jaxslam.graph.solve_landmarks`, gtsam's
+``BearingRangeFactor2D`` convention, F over both factor kinds). ``--init ekfslam`` starts from
+the EKF-SLAM estimate of the same file (``jaxslam ekfslam`` run in-process, known
+association) — the way to Victoria Park's best known optimum (batch LM from odometry stalls in a
+poor local minimum); ``--init lago`` and ``--robust`` apply to pose-only graphs. g2o 2D has no
+bearing-range edge, so for such files ``optimized.g2o`` holds the estimated ``VERTEX_SE2`` and
+``VERTEX_XY`` vertices (landmark ids offset by ``max pose id + 1``: g2o ids share one namespace)
+and the pose-pose edges; the sightings stay in the input file. 3D files are read by the library
+but not solved (a clear error).
 """
 
 from __future__ import annotations
@@ -51,9 +60,10 @@ _STEP_LOG = _StepLog()
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", choices=("lm", "gn"), default="lm", help="default lm")
-    p.add_argument("--init", choices=("odometry", "lago"), default="odometry",
+    p.add_argument("--init", choices=("odometry", "lago", "ekfslam"), default="odometry",
                    help="initial guess: the file's values (odometry chaining for files without "
-                        "vertices) or LAGO's orientation-first estimate")  # fmt: skip
+                        "vertices), LAGO's orientation-first estimate (pose-only graphs), or the "
+                        "EKF-SLAM estimate (graphs with landmarks)")  # fmt: skip
     p.add_argument("--linear", choices=("direct", "pcg"), default="direct",
                    help="linear solver: host sparse direct (default) or PCG")  # fmt: skip
     p.add_argument("--max-steps", type=int, default=100, help="maximum solver steps (default 100)")
@@ -88,11 +98,9 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         raise FileNotFoundError(2, "No such file or directory", str(path))
     g = _read(path)
     if g.num_obs:
-        raise io.DataFormatError(
-            path, None,
-            f"{g.num_obs} landmark measurements: the pose-graph solver handles pose-pose edges "
-            "only for now (landmark factors are planned)",
-        )  # fmt: skip
+        return _run_landmarks(args, ctx, path, g)
+    if args.init == "ekfslam":
+        raise UsageError("--init ekfslam needs landmark sightings; this file has none")
     if g.num_edges == 0:
         raise io.DataFormatError(path, None, "no pose-pose edges to optimise")
     G, poses_file = graph.from_io(g)
@@ -173,6 +181,123 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         result["init_robust_cost"] = float(sol.initial_robust_cost)
         result["final_robust_cost"] = float(sol.final_robust_cost)
     return result
+
+
+def _ekf_start(path: pathlib.Path, g, ctx: Context):
+    """Poses and landmarks of ``jaxslam ekfslam INPUT`` (known association), run in-process."""
+    import tempfile
+
+    import numpy as np
+
+    from ._main import main as cli_main
+
+    with tempfile.TemporaryDirectory() as d:
+        ctx.log("posegraph: --init ekfslam: running jaxslam ekfslam on the same file")
+        rc = cli_main(["ekfslam", str(path), "--out", d, "--quiet"])
+        if rc != 0:
+            raise RuntimeError(f"--init ekfslam: jaxslam ekfslam failed (exit code {rc})")
+        tum = np.loadtxt(pathlib.Path(d) / "trajectory.tum", ndmin=2)
+        lm = np.loadtxt(pathlib.Path(d) / "landmarks.csv", delimiter=",", skiprows=1, ndmin=2)
+    if tum.shape[0] != g.num_poses:
+        raise RuntimeError(
+            f"--init ekfslam: trajectory.tum has {tum.shape[0]} rows, expected {g.num_poses}"
+        )
+    # TUM rows follow the graph's pose order; quaternion (qx, qy, qz, qw) of a yaw rotation
+    poses = np.column_stack([tum[:, 1], tum[:, 2], 2.0 * np.arctan2(tum[:, 6], tum[:, 7])])
+    landmarks = np.array(g.landmarks, dtype=np.float64)  # never-initialised ones keep the file's
+    if lm.size:
+        idx = np.searchsorted(g.landmark_ids, lm[:, 0].astype(np.int64))
+        landmarks[idx] = lm[:, 1:3]
+    return poses, landmarks
+
+
+def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g):
+    """The posegraph command for a graph with range-bearing landmark sightings."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .. import graph, io
+
+    if args.robust is not None:
+        raise UsageError("--robust applies to pose-only graphs (landmark factors are not robust)")
+    if args.init == "lago":
+        raise UsageError("--init lago applies to pose-only graphs; use odometry or ekfslam")
+    G, poses_file, lms_file = graph.landmark_graph_from_io(g)
+    initial_error = float(graph.landmark_error(G, poses_file, lms_file))
+    if args.init == "ekfslam":
+        p0, l0 = _ekf_start(path, g, ctx)
+        poses0 = jnp.asarray(p0, dtype=poses_file.dtype)
+        lms0 = jnp.asarray(l0, dtype=lms_file.dtype)
+    else:
+        poses0, lms0 = poses_file, lms_file
+    init_error = float(graph.landmark_error(G, poses0, lms0))
+    ctx.log(f"posegraph: {g.num_poses} poses, {g.num_landmarks} landmarks, {g.num_edges} edges, "
+            f"{g.num_obs} sightings; F at the file's values {initial_error:.10g}, after --init "
+            f"{args.init} {init_error:.10g}")  # fmt: skip
+    pattern = graph.landmark_pattern(G)
+
+    def solve():
+        return graph.solve_landmarks(G, poses0, lms0, solver=args.solver, linear=args.linear,
+                                     max_steps=args.max_steps, pattern=pattern)  # fmt: skip
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(solve())
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(solve())
+    solve_s = time.perf_counter() - t0
+    compile_s = max(first - solve_s, 0.0)
+    poses = np.asarray(sol.poses, dtype=np.float64)
+    lms = np.asarray(sol.landmarks, dtype=np.float64)
+    offset = int(g.pose_ids.max()) + 1 if g.num_poses else 0
+    empty = dict(
+        obs_pose=np.zeros((0,), np.int64), obs_landmark=np.zeros((0,), np.int64),
+        obs_z=np.zeros((0, 2)), obs_info=np.zeros((0, 2, 2)), obs_kind=np.zeros((0,), np.int64),
+    )  # fmt: skip
+    g_out = dataclasses.replace(g, landmark_ids=g.landmark_ids + offset, **empty)
+    io.write_g2o(ctx.path("optimized.g2o"), g_out, poses=poses, landmarks=lms)
+    ctx.log(f"posegraph: {args.solver} F {float(sol.final_error):.10g} after "
+            f"{int(sol.num_accepted_steps)} iterations ({int(sol.num_steps)} steps), "
+            f"converged={bool(sol.converged)}; wrote {ctx.path('optimized.g2o')}")  # fmt: skip
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from .. import plot
+
+        fig, ax = plt.subplots(figsize=(8, 8))
+        plot.pose_graph(poses, g.i, g.j, ax=ax, show_vertices=g.num_poses < 2000)
+        ax.plot(lms[:, 0], lms[:, 1], "r+", ms=5, label=f"{g.num_landmarks} landmarks")
+        ax.legend(fontsize=8)
+        ax.set_title(f"{path.name}: F {init_error:.4g} → {float(sol.final_error):.6g} "
+                     f"({args.solver} from {args.init}, {int(sol.num_accepted_steps)} "
+                     "iterations)")  # fmt: skip
+        plot.save(fig, ctx.path("graph.png"))
+    return {
+        "input": str(path),
+        "poses": int(g.num_poses),
+        "edges": int(g.num_edges),
+        "landmarks": int(g.num_landmarks),
+        "sightings": int(g.num_obs),
+        "solver": args.solver,
+        "init": args.init,
+        "initial_error": initial_error,
+        "init_error": init_error,
+        "final_error": float(sol.final_error),
+        "chi2": 2.0 * float(sol.final_error),
+        "iterations": int(sol.num_accepted_steps),
+        "steps": int(sol.num_steps),
+        "converged": bool(sol.converged),
+        "status": int(sol.status),
+        "compile_seconds": compile_s,
+        "solve_seconds": solve_s,
+        "robust": None,
+    }
 
 
 COMMAND = Command(

@@ -12,6 +12,18 @@ from ._init import (
     lago_orientations as lago_orientations,
     spanning_tree_initialize as spanning_tree_initialize,
 )
+from ._landmarks import (
+    LandmarkGraph as LandmarkGraph,
+    bearing_range_residuals as bearing_range_residuals,
+    landmark_error as landmark_error,
+    landmark_graph_from_io as landmark_graph_from_io,
+)
+from ._landmarks_solve import (
+    LandmarkSolution as LandmarkSolution,
+    landmark_normal_equations as landmark_normal_equations,
+    landmark_pattern as landmark_pattern,
+    solve_landmarks as solve_landmarks,
+)
 from ._marginals import marginals as marginals
 from ._relax import RelaxationResult as RelaxationResult, relax as relax
 from ._residuals import (
@@ -30,22 +42,30 @@ from ._sparse_solve import (
 __all__ = [
     "PRIOR_SIGMAS",
     "GraphSolution",
+    "LandmarkGraph",
+    "LandmarkSolution",
     "PoseGraph",
     "ROBUST_KINDS",
     "RelaxationResult",
     "Robust",
     "SolveProgress",
+    "bearing_range_residuals",
     "edge_residuals",
     "error",
     "from_io",
     "lago_initialize",
     "lago_orientations",
+    "landmark_error",
+    "landmark_graph_from_io",
+    "landmark_normal_equations",
+    "landmark_pattern",
     "marginals",
     "parse_robust",
     "print_progress",
     "relax",
     "robust_cost",
     "solve",
+    "solve_landmarks",
     "solve_sparse",
     "spanning_tree_initialize",
     "sparse",
