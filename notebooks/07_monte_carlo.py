@@ -83,7 +83,8 @@ assert float(tuned.nees_steps_in_band) >= 0.8, "the tuned filter should be consi
 # Landmarks are initialised from their first sighting (inverse observation model, linearised
 # covariance with the pose cross terms). A run *fails* when anything diverges or when the
 # association made a wrong update or created a duplicate landmark — scored inside the run
-# against the simulator's true ids.
+# against the simulator's true ids. The χ² averages keep the runs with association errors (only
+# diverged runs are left out): that is the consistency a user of the filter sees.
 
 # %%
 slam_runs = 20 if SMOKE else 500
@@ -92,12 +93,11 @@ t0 = time.perf_counter()
 slam = jax.block_until_ready(slam_fn(keys[:slam_runs]))
 print(f"{slam_runs} EKF-SLAM runs in {time.perf_counter() - t0:.1f} s (compile included)")
 ss = mc.summarize(slam)
-ok = ~np.asarray(slam.failed)
 print(
-    f"association failures: {int(ss.num_association_failures)} of {slam_runs} runs; "
-    f"average pose NEES of the others {float(jnp.mean(ss.nees_mean)):.2f}, "
+    f"association failures: {int(ss.num_association_failures)} of {slam_runs} runs, "
+    f"{int(ss.num_diverged)} diverged; average pose NEES {float(jnp.mean(ss.nees_mean)):.2f}, "
     f"{float(ss.nees_in_band_fraction):.0%} of (run, step) pairs inside the χ²(3) 95 % interval; "
-    f"median landmark RMSE {float(np.median(np.asarray(slam.landmark_rmse)[ok])):.3f} m"
+    f"median landmark RMSE {float(np.median(np.asarray(slam.landmark_rmse))):.3f} m"
 )
 
 # %% [markdown]
@@ -129,7 +129,11 @@ axes[0].set(xlabel="step", ylabel="average pose NEES", title=f"EKF localization,
 axes[0].legend(fontsize=8)
 axes[1].plot(t, np.asarray(ss.nees_mean), label="EKF-SLAM (nn association)")
 axes[1].axhspan(float(ss.nees_band.lower), float(ss.nees_band.upper), color="0.85")
-axes[1].set(xlabel="step", ylabel="average pose NEES", title=f"{int(ok.sum())} runs without errors")
+axes[1].set(
+    xlabel="step",
+    ylabel="average pose NEES",
+    title=f"{slam_runs} runs, {int(ss.num_association_failures)} with association errors",
+)
 axes[1].legend(fontsize=8)
 axes[2].loglog(sizes, throughput, "o-")
 axes[2].set(xlabel="runs per call", ylabel="run-steps / s", title="throughput vs batch size")

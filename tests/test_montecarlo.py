@@ -164,31 +164,43 @@ def test_ekfslam_association_score_matches_host_scorer(slam_nn_batch):
     w, d, _ = mc.association_counts(slot, event, true, valid, 4, 3)
     host = filters.association_errors(slot, event, true, valid, 4)
     assert (int(w), int(d)) == (host.wrong, host.duplicates) == (1, 1)
+    # clutter: the second step's measurement 0 is clutter fused into slot 1 (wrong), and a clutter
+    # measurement creating slot 3 is spurious (owner -2), not a duplicate
+    slot = jnp.array([[0, 1], [1, 3]])
+    event = jnp.array([[2, 2], [1, 2]])
+    true = jnp.array([[0, 1], [1, 0]])
+    valid = jnp.ones((2, 2), bool)
+    clutter = jnp.array([[False, False], [True, True]])
+    w, d, owner = mc.association_counts(slot, event, true, valid, 4, 3, outlier=clutter)
+    assert (int(w), int(d)) == (1, 0)
+    np.testing.assert_array_equal(np.asarray(owner), [0, 1, -1, -2])
 
 
 def test_ekfslam_runs_consistent_and_failures_flagged(slam_nn_batch):
     stats, _ = slam_nn_batch
     errs = np.asarray(stats.association_errors)
-    # every association error is a failure; otherwise the runs here are finite and not diverged
-    np.testing.assert_array_equal(np.asarray(stats.failed), errs > 0)
+    # no run diverged; the failure count is the runs with an association error
+    assert not np.any(np.asarray(stats.failed))
     s = mc.summarize(stats)
-    assert int(s.num_association_failures) == int(np.sum(errs > 0)) < 20
-    # the runs with correct association are χ²-consistent (pose NEES ~ 3 on average, NIS ~ 2)
+    assert int(s.num_diverged) == 0
+    assert int(s.num_failures) == int(s.num_association_failures) == int(np.sum(errs > 0)) < 20
+    # all runs (wrong associations included) are χ²-consistent (pose NEES ~ 3, NIS ~ 2)
     assert abs(float(jnp.mean(s.nees_mean)) - 3.0) < 0.75
     assert 0.85 <= float(s.nees_in_band_fraction) <= 1.0
     assert abs(float(jnp.mean(s.nis_mean)) - 2.0) < 0.3
     # map error over initialised slots: a few sensor σ's (σ_r = 0.1 m), not metres
-    ok = ~np.asarray(stats.failed)
-    assert 0.0 < float(np.median(np.asarray(stats.landmark_rmse)[ok])) < 0.3
+    assert 0.0 < float(np.median(np.asarray(stats.landmark_rmse))) < 0.3
     with pytest.raises(ValueError, match="association"):
         mc.ekfslam_run(SLAM_CFG, jr.key(0), association="psychic")
 
 
 @pytest.mark.slow
-def test_cli_montecarlo_ekfslam_float32(tmp_path):
+@pytest.mark.parametrize("estimator", ["localization", "ekfslam"])
+def test_cli_montecarlo_float32(tmp_path, estimator):
+    extra = ["--association", "nn"] if estimator == "ekfslam" else []
     p = subprocess.run(
-        [sys.executable, "-m", "jaxslam", "montecarlo", "--estimator", "ekfslam",
-         "--association", "nn", "--runs", "16", "--steps", "15", "--chunk", "8", "--float32",
+        [sys.executable, "-m", "jaxslam", "montecarlo", "--estimator", estimator, *extra,
+         "--runs", "16", "--steps", "15", "--chunk", "8", "--float32",
          "--out", str(tmp_path / "mc"), "--json"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
@@ -198,8 +210,13 @@ def test_cli_montecarlo_ekfslam_float32(tmp_path):
                 "nees_mean", "nees_in_band_fraction", "failures"):  # fmt: skip
         assert key in res
     assert res["runs"] == 16 and res["steps"] == 15 and res["dtype"] == "float32"
-    assert res["estimator"] == "ekfslam" and res["association"] == "nn"
-    assert 0 <= res["association_failures"] <= res["failures"] < 16
-    assert 1.0 < res["nees_mean"] < 6.0 and res["landmark_rmse_mean_m"] < 0.5
+    assert res["estimator"] == estimator and 1.0 < res["nees_mean"] < 6.0
+    if estimator == "ekfslam":
+        assert res["association"] == "nn" and res["diverged"] == 0
+        # 15 steps from a known start: few association mistakes (seed 0 gives 1 of 16 runs)
+        assert res["association_failures"] == res["failures"] <= 3
+        assert res["landmark_rmse_mean_m"] < 0.5
+    else:
+        assert res["failures"] == 0 and res["association"] is None
     assert json.loads((tmp_path / "mc" / "summary.json").read_text())["runs"] == 16
     assert (tmp_path / "mc" / "nees.png").stat().st_size > 0

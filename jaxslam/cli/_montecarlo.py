@@ -126,6 +126,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         ),
         "failures": int(s.num_failures),
         "association_failures": int(s.num_association_failures),
+        "diverged": int(s.num_diverged),
         "figures": [f1.name, f2.name],
     }
     ctx.path("summary.json").write_text(

@@ -25,6 +25,7 @@ def association_counts(
     valid: Bool[Array, "num_steps max_obs"],
     max_landmarks: int,
     num_landmarks: int,
+    outlier: Bool[Array, "num_steps max_obs"] | None = None,
 ) -> tuple[Int[Array, ""], Int[Array, ""], Int[Array, " max_landmarks"]]:
     """``(wrong, duplicates, slot_truth)`` of one EKF-SLAM run, in JAX (jit/vmap-able).
 
@@ -34,21 +35,28 @@ def association_counts(
     ``INITIALISED`` one is a *duplicate* when its landmark already owned a slot. ``slot_truth``
     is the true landmark id of each slot (``-1`` for slots never initialised).
 
+    Clutter (``outlier``, the simulator's flag of valid slots whose ``z`` was replaced): an
+    ``UPDATED`` clutter measurement is *wrong* (the filter fused clutter into a landmark); an
+    ``INITIALISED`` one creates a spurious slot (``slot_truth = -2``, so any later update of it
+    is wrong) but is not a duplicate. With ``outlier=None`` (no clutter) the rules are exactly
+    the host scorer's.
+
     Static arguments: ``max_landmarks``, ``num_landmarks`` (number of true landmarks).
     """
     L, M = int(max_landmarks), int(num_landmarks)
 
     def body(carry, x):
         owner, owned, wrong, dup = carry
-        s, e, tid, ok = x
+        s, e, tid, ok, clutter = x
         s_c = jnp.clip(s, 0, L - 1)
         t_c = jnp.clip(tid, 0, M - 1)
         upd = ok & (e == UPDATED)
         ini = ok & (e == INITIALISED)
-        wrong = wrong + (upd & (owner[s_c] != tid)).astype(jnp.int32)
-        dup = dup + (ini & owned[t_c]).astype(jnp.int32)
-        owner = owner.at[s_c].set(jnp.where(ini, tid, owner[s_c]))
-        owned = owned.at[t_c].set(owned[t_c] | ini)
+        wrong = wrong + (upd & (clutter | (owner[s_c] != tid))).astype(jnp.int32)
+        dup = dup + (ini & ~clutter & owned[t_c]).astype(jnp.int32)
+        new_owner = jnp.where(clutter, -2, tid)
+        owner = owner.at[s_c].set(jnp.where(ini, new_owner, owner[s_c]))
+        owned = owned.at[t_c].set(owned[t_c] | (ini & ~clutter))
         return (owner, owned, wrong, dup), None
 
     init = (
@@ -57,6 +65,8 @@ def association_counts(
         jnp.zeros((), jnp.int32),
         jnp.zeros((), jnp.int32),
     )
+    if outlier is None:
+        outlier = jnp.zeros(jnp.shape(valid), bool)
     xs = tuple(
         jnp.reshape(a, (-1,))
         for a in (
@@ -64,6 +74,7 @@ def association_counts(
             event.astype(jnp.int32),
             true_ids.astype(jnp.int32),
             valid,
+            outlier,
         )
     )
     (owner, _, wrong, dup), _ = jax.lax.scan(body, init, xs)
@@ -91,9 +102,12 @@ def ekfslam_run(
     Returned :class:`RunStats`: ``nees[t]`` the NEES of the pose marginal after step ``t``;
     ``nis``/``nis_dof`` of the applied updates; position/heading RMSE of the filtered path;
     ``landmark_rmse`` over the initialised slots, each against the true landmark that created
-    it; ``association_errors`` = wrong updates + duplicate landmarks. A run ``failed`` when
-    anything is non-finite, a NEES exceeds ``divergence_nees``, or any association error
-    occurred (the Monte Carlo failure rate counts divergence and wrong data association).
+    it; ``association_errors`` = wrong updates + duplicate landmarks (clutter rules: see
+    :func:`association_counts`). ``failed`` marks divergence (anything non-finite, or a NEES
+    above ``divergence_nees``): such runs are left out of the χ² averages of
+    :func:`jaxslam.montecarlo.summarize`; runs with association errors stay in them (their
+    NEES is what a user of the filter would see) and are counted as failures separately
+    (``Summary.num_failures`` counts both kinds).
 
     ``q_scale``/``r_scale`` scale the noise the *filter* assumes (the simulation keeps the true
     values). Static arguments: ``config``'s static fields, ``association``, ``max_landmarks``.
@@ -145,7 +159,9 @@ def _ekfslam_run_full(
     pos = jnp.sqrt(jnp.mean(jnp.sum(err[:, :2] ** 2, axis=-1)))
     head = jnp.sqrt(jnp.mean(geometry.wrap_angle(err[:, 2]) ** 2))
 
-    wrong, dup, owner = association_counts(res.slot, res.event, run.true_ids, run.valid, L, M)
+    wrong, dup, owner = association_counts(
+        res.slot, res.event, run.true_ids, run.valid, L, M, outlier=run.outlier
+    )
     lm_est = jnp.reshape(res.final.mean[3:], (L, 2))
     seen = res.final.seen & (owner >= 0)
     lm_true = run.landmarks[jnp.clip(owner, 0, M - 1)]
@@ -157,7 +173,7 @@ def _ekfslam_run_full(
     finite = jnp.all(jnp.isfinite(nees)) & jnp.all(jnp.isfinite(mean)) & jnp.isfinite(ll)
     finite = finite & jnp.all(jnp.isfinite(res.final.mean))
     errors = wrong + dup
-    failed = ~finite | jnp.any(nees > divergence_nees) | (errors > 0)
+    failed = ~finite | jnp.any(nees > divergence_nees)
     stats = RunStats(
         nees=nees,
         nis=res.nis,

@@ -32,8 +32,7 @@ class RunStats(eqx.Module):
     position_rmse: Float[Array, ""]
     heading_rmse: Float[Array, ""]
     log_likelihood: Float[Array, ""]
-    failed: Bool[Array, ""]  # non-finite estimate, covariance not PD, divergence (or, for
-    #                          EKF-SLAM, a data-association error)
+    failed: Bool[Array, ""]  # diverged: non-finite estimate, covariance not PD, huge NEES
     landmark_rmse: Float[Array, ""]  # EKF-SLAM: map error over initialised slots (0: known map)
     association_errors: Int[Array, ""]  # EKF-SLAM: wrong updates + duplicates (0: known ids)
 
@@ -47,7 +46,8 @@ class Summary(eqx.Module):
     nees_steps_in_band: Float[Array, ""]  # fraction of steps whose average lies in the band
     nees_in_band_fraction: Float[Array, ""]  # fraction of (run, step) pairs with NEES in χ²_3 95 %
     nis_mean: Float[Array, " num_steps"]  # average per-update NIS per step (expected 2)
-    num_failures: Int[Array, ""]
+    num_failures: Int[Array, ""]  # runs that diverged or made a data-association error
+    num_diverged: Int[Array, ""]  # runs that diverged (left out of the averages above)
     num_association_failures: Int[Array, ""]  # runs with at least one data-association error
 
 
@@ -202,7 +202,8 @@ def run_batch(
 
 
 def summarize(stats: RunStats, *, alpha: float = 0.05) -> Summary:
-    """χ² consistency of a batch of :class:`RunStats` (failed runs excluded from the averages)."""
+    """χ² consistency of a batch of :class:`RunStats`: diverged runs (``failed``) are left out of
+    the averages; ``num_failures`` counts runs that diverged or made an association error."""
     ok = ~stats.failed
     n_ok = jnp.maximum(jnp.sum(ok), 1)
     w = ok.astype(stats.nees.dtype)[:, None]
@@ -223,6 +224,7 @@ def summarize(stats: RunStats, *, alpha: float = 0.05) -> Summary:
         nees_steps_in_band=steps_in,
         nees_in_band_fraction=pair_frac.astype(nees.dtype),
         nis_mean=nis_mean,
-        num_failures=jnp.sum(stats.failed).astype(jnp.int32),
+        num_failures=jnp.sum(stats.failed | (stats.association_errors > 0)).astype(jnp.int32),
+        num_diverged=jnp.sum(stats.failed).astype(jnp.int32),
         num_association_failures=jnp.sum(stats.association_errors > 0).astype(jnp.int32),
     )
