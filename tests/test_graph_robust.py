@@ -118,9 +118,10 @@ def test_robust_validation_and_parse():
     assert str(graph.Robust("gemanmcclure", 0.5)) == "gemanmcclure:0.5"
     with pytest.raises(ValueError, match="kind"):
         graph.Robust("tukey", 1.0)
-    for bad in (0.0, -1.0, float("nan"), float("inf"), True, "1"):
+    for bad in (0.0, -1.0, float("nan"), float("inf"), True, "1", 1e25, 1e-25):
         with pytest.raises(ValueError, match="threshold"):
             graph.Robust("huber", bad)
+    assert graph.Robust("cauchy", np.float32(2.0)) == graph.Robust("cauchy", 2.0)
     for spec, msg in (
         ("huber", "KIND:THRESHOLD"),
         ("huber:1:2", "KIND:THRESHOLD"),

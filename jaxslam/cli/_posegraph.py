@@ -7,7 +7,8 @@ edges, gtsam's convention, no prior); the gauge is fixed during the solve by gts
 first pose. ``--robust KIND:THRESHOLD`` (huber|cauchy|gemanmcclure|dcs) puts gtsam's
 ``noiseModel.Robust`` kernel on every edge (:class:`jaxslam.graph.Robust`); ``--json`` then adds
 ``final_robust_cost`` (Σ ρ over the edges at the optimum) and ``init_robust_cost``. Every solver
-step is logged on stderr (step, iteration, cost, λ, accepted; ``--quiet`` silences it).
+step of a pose-only graph is logged on stderr (step, iteration, cost, λ, accepted; ``--quiet``
+silences it); the landmark solver logs its summary only.
 
 Files with range-bearing landmark sightings (gtsam load2D ``BR`` lines, e.g. Victoria Park) are
 solved jointly over poses and landmarks (:func:`jaxslam.graph.solve_landmarks`, gtsam's
@@ -206,7 +207,12 @@ def _ekf_start(path: pathlib.Path, g, ctx: Context):
     poses = np.column_stack([tum[:, 1], tum[:, 2], 2.0 * np.arctan2(tum[:, 6], tum[:, 7])])
     landmarks = np.array(g.landmarks, dtype=np.float64)  # never-initialised ones keep the file's
     if lm.size:
-        idx = np.searchsorted(g.landmark_ids, lm[:, 0].astype(np.int64))
+        ids = lm[:, 0].astype(np.int64)
+        idx = np.clip(np.searchsorted(g.landmark_ids, ids), 0, max(g.num_landmarks - 1, 0))
+        unknown = g.landmark_ids[idx] != ids
+        if np.any(unknown):
+            raise RuntimeError(f"--init ekfslam: landmark ids {ids[unknown][:5].tolist()} of the "
+                               "EKF-SLAM map are not in the file")  # fmt: skip
         landmarks[idx] = lm[:, 1:3]
     return poses, landmarks
 

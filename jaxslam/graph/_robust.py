@@ -26,10 +26,12 @@ for tiny ``u``, so values and derivatives are finite everywhere, including ``e =
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Literal
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 #: kernel names accepted by :class:`Robust` (and the CLI's ``--robust KIND:THRESHOLD``).
@@ -56,10 +58,13 @@ class Robust(eqx.Module):
     def __init__(self, kind: RobustKind, threshold: float):
         if not isinstance(kind, str) or kind.lower() not in KINDS:
             raise ValueError(f"kind: expected one of {', '.join(KINDS)}, got {kind!r}")
-        if isinstance(threshold, bool) or not isinstance(threshold, int | float):
+        if isinstance(threshold, bool | np.bool_) or not isinstance(threshold, numbers.Real):
             raise ValueError(f"threshold: expected a positive number, got {threshold!r}")
         if not (math.isfinite(float(threshold)) and float(threshold) > 0):
             raise ValueError(f"threshold: expected a finite number > 0, got {threshold!r}")
+        if not 1e-15 <= float(threshold) <= 1e15:
+            # k² must stay a normal float32 number: the kernels square the threshold
+            raise ValueError(f"threshold: expected a value in [1e-15, 1e15], got {threshold!r}")
         self.kind = kind.lower()
         self.threshold = float(threshold)
 
