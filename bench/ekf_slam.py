@@ -3,16 +3,26 @@ known ids): filterpy's ExtendedKalmanFilter in a Python loop vs jaxslam.filters.
 
 Anchor: filterpy 2.0 ``ExtendedKalmanFilter`` with dense ``F``/``Q``/``H`` from hand-derived
 Jacobians and the landmark augmentation done by hand (the usual recipe). jaxslam: structured
-O(n) prediction and O(n²) Joseph updates in a ``lax.scan``, jit, and ``vmap`` over runs.
-Both are checked to agree (final mean and covariance, float64, 1e-9).
+O(n) prediction and O(n²) Joseph updates (one fused rank-2 pass over ``P`` per measurement,
+closed-form 2 × 2 innovation inverse, ``lax.cond`` between update and initialisation) in a
+``lax.scan``, jit, and ``vmap`` over runs. Both are checked to agree (final mean and covariance,
+float64, 1e-9).
 
-Run: ``python -m bench.ekf_slam [--runs 1000] [--chunk 250]``. Writes
-``bench/results/ekf_slam.json``. Latest numbers: see the JSON and the report of the run.
+Every timing is recorded twice: wall time (``steady_s``, the median of repeats) and process CPU
+time (``cpu_steady_s``, the least of repeats; ``time.process_time``). On a shared, loaded machine
+the wall time of a single-threaded computation includes the time spent waiting for a core, and
+that wait differs between the filterpy and the jaxslam phases of one run; CPU time does not
+count it, so ``ratios_vs_filterpy_cpu`` is the load-robust comparison (the two agree on a quiet
+machine, where XLA and NumPy use one thread each at these sizes).
+
+Run: ``python -m bench.ekf_slam [--runs 1000] [--chunk 64] [--chunks 32 128 250]``.
+Writes ``bench/results/ekf_slam.json``. Latest numbers: see the JSON and the report of the run.
 """
 
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 
@@ -111,7 +121,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=500)
     ap.add_argument("--landmarks", type=int, default=20)
     ap.add_argument("--runs", type=int, default=1000)
-    ap.add_argument("--chunk", type=int, default=250)
+    ap.add_argument("--chunk", type=int, default=64)
+    ap.add_argument("--chunks", type=int, nargs="*", default=[], help="extra chunk sizes to time")
     ap.add_argument("--sweep", type=int, nargs="*", default=[20, 100, 400])
     ap.add_argument("--sweep-steps", type=int, default=100)
     args = ap.parse_args(argv)
@@ -122,12 +133,30 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from bench._common import time_jax, time_python, write_result
+
+    def cpu_time(fn, *a, repeats=3):
+        """Least process CPU time of ``repeats`` calls (after the timed warm-up of time_jax)."""
+        best = float("inf")
+        for _ in range(repeats):
+            c0 = time.process_time()
+            jax.block_until_ready(fn(*a))
+            best = min(best, time.process_time() - c0)
+        return best
+
     from jaxslam import filters, models
 
     T, L, PER = args.steps, args.landmarks, 5
     p = make_problem(L, T, PER)
-    fp = time_python(filterpy_run, p, L, repeats=1)
+    # warm-up first: the first call also pays filterpy's (scipy's) import and NumPy's first-call
+    # costs, which are not a per-step cost (timing it inflated the ratios of earlier versions)
     x_fp, P_fp = filterpy_run(p, L)
+    fp = time_python(filterpy_run, p, L, repeats=3)
+    best = float("inf")
+    for _ in range(3):
+        c0 = time.process_time()
+        filterpy_run(p, L)
+        best = min(best, time.process_time() - c0)
+    fp["cpu_steady_s"] = best
 
     def make_run(dtype, Lc):
         def run(odo, z):
@@ -154,6 +183,7 @@ def main(argv=None):
     odo64, z64 = jnp.asarray(p["odo"]), jnp.asarray(p["z"])
     one = jax.jit(make_run(jnp.float64, L))
     t_one = time_jax(one, odo64, z64)
+    t_one["cpu_steady_s"] = cpu_time(one, odo64, z64, repeats=5)
     m, P = one(odo64, z64)
     agree = {
         "max_abs_mean_diff": float(np.max(np.abs(np.asarray(m) - x_fp))),
@@ -161,23 +191,29 @@ def main(argv=None):
     }
     agree["ok_1e-9"] = agree["max_abs_mean_diff"] < 1e-9 and agree["max_abs_cov_diff"] < 1e-9
 
-    rng = np.random.default_rng(1)
-    N, C = args.runs, min(args.chunk, args.runs)
-    batch = {}
+    N = args.runs
+    batch, chunk_sweep = {}, {}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         many = jax.jit(jax.vmap(make_run(dt, L)))
-        odo_b = jnp.asarray(p["odo"][None] + 1e-3 * rng.standard_normal((C, T, 3)), dt)
-        z_b = jnp.broadcast_to(jnp.asarray(p["z"], dt), (C, T, PER, 2))
-        tm = time_jax(many, odo_b, z_b, repeats=2)
-        chunks = -(-N // C)
-        total = tm["steady_s"] * chunks
-        batch[name] = {
-            **tm,
-            "runs": chunks * C,
-            "chunk": C,
-            "total_s": total,
-            "run_steps_per_s": chunks * C * T / total,
-        }
+        for C in sorted({min(c, N) for c in [args.chunk, *args.chunks]}):
+            rng = np.random.default_rng(1)
+            odo_b = jnp.asarray(p["odo"][None] + 1e-3 * rng.standard_normal((C, T, 3)), dt)
+            z_b = jnp.broadcast_to(jnp.asarray(p["z"], dt), (C, T, PER, 2))
+            tm = time_jax(many, odo_b, z_b, repeats=2)
+            tm["cpu_steady_s"] = cpu_time(many, odo_b, z_b, repeats=2)
+            chunks = -(-N // C)
+            total = tm["steady_s"] * chunks
+            entry = {
+                **tm,
+                "runs": chunks * C,
+                "chunk": C,
+                "total_s": total,
+                "run_steps_per_s": chunks * C * T / total,
+                "cpu_run_steps_per_s": C * T / tm["cpu_steady_s"],
+            }
+            chunk_sweep.setdefault(name, {})[str(C)] = entry
+            if C == min(args.chunk, N):
+                batch[name] = entry
 
     sweep = {}
     for Ls in args.sweep:
@@ -187,12 +223,14 @@ def main(argv=None):
         p.update(ps)
         fn = jax.jit(make_run(jnp.float64, Ls))
         tt = time_jax(fn, jnp.asarray(ps["odo"]), jnp.asarray(ps["z"]), repeats=3)
+        tt["cpu_steady_s"] = cpu_time(fn, jnp.asarray(ps["odo"]), jnp.asarray(ps["z"]))
         p.clear()
         p.update(p_saved)
         sweep[str(Ls)] = {
             **tt,
             "state_dim": 3 + 2 * Ls,
             "step_us": 1e6 * tt["steady_s"] / args.sweep_steps,
+            "cpu_step_us": 1e6 * tt["cpu_steady_s"] / args.sweep_steps,
         }
 
     fp_sps = T / fp["steady_s"]
@@ -213,6 +251,12 @@ def main(argv=None):
             "vmap_float64": batch["float64"]["run_steps_per_s"] / fp_sps,
             "vmap_float32": batch["float32"]["run_steps_per_s"] / fp_sps,
         },
+        "ratios_vs_filterpy_cpu": {
+            "one_run": fp["cpu_steady_s"] / t_one["cpu_steady_s"],
+            "vmap_float64": batch["float64"]["cpu_run_steps_per_s"] * fp["cpu_steady_s"] / T,
+            "vmap_float32": batch["float32"]["cpu_run_steps_per_s"] * fp["cpu_steady_s"] / T,
+        },
+        "vmap_chunk_sweep": chunk_sweep,
         "step_cost_vs_landmarks": sweep,
     }
     path = write_result("ekf_slam", result)
@@ -221,11 +265,14 @@ def main(argv=None):
         f"jaxslam 1 run   {T / t_one['steady_s']:10.0f} steps/s  compile {t_one['compile_s']:.2f} s"
     )
     for k, v in batch.items():
-        print(f"jaxslam vmap {k} {v['run_steps_per_s']:10.0f} run-steps/s (chunk {C})")
+        print(f"jaxslam vmap {k} {v['run_steps_per_s']:10.0f} run-steps/s (chunk {v['chunk']})")
     print("ratios", {k: round(v, 1) for k, v in result["ratios_vs_filterpy"].items()})
+    print("ratios (cpu)", {k: round(v, 1) for k, v in result["ratios_vs_filterpy_cpu"].items()})
+    for k, v in chunk_sweep.items():
+        print(k, {c: round(e["cpu_run_steps_per_s"]) for c, e in v.items()}, "cpu run-steps/s")
     print("agreement", agree)
     for k, v in sweep.items():
-        print(f"L={k:>4}: {v['step_us']:.1f} us/step")
+        print(f"L={k:>4}: {v['step_us']:.1f} us/step (cpu {v['cpu_step_us']:.1f})")
     print(f"wrote {path}")
 
 

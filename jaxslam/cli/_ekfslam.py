@@ -2,9 +2,19 @@
 ``victoria_park.txt`` or a file written by ``jaxslam simulate``) or an UTIAS MRCLAM dataset
 directory. Writes ``trajectory.tum``, ``landmarks.csv`` and ``map.png`` (CONVENTIONS.md).
 
-Data preparation (host, NumPy), then :func:`jaxslam.filters.run_ekf_slam` with known data
-association, run in fixed-size chunks of steps (one compilation; a progress bar on stderr between
-chunks; padded steps are exact no-ops).
+Data preparation (host, NumPy), then :func:`jaxslam.filters.run_ekf_slam`, run in fixed-size
+chunks of steps (one compilation; a progress bar on stderr between chunks; padded steps are exact
+no-ops).
+
+Data association (``--association``): ``known`` (default) gives the filter the source's landmark
+ids. ``nn`` (gated nearest neighbour) and ``jcbb`` (joint compatibility) hide them: the filter
+receives ``-1`` for every id and decides itself (χ²₂ gate 0.99, new-landmark threshold 0.999, the
+library defaults); ``--slots`` landmark slots (default twice the source's landmark count plus 5,
+room for duplicates; a sighting with no free slot is dropped and counted). The ids are used only
+after the run, to score the decisions (:func:`jaxslam.filters.association_errors`: ``wrong``
+updates, ``duplicate`` landmarks, their rate per sighting) and to name each slot in
+``landmarks.csv`` after the landmark whose sighting created it (so duplicates repeat an id). For
+a load2D file the file's landmark ids are the reference (exact for a ``jaxslam simulate`` run).
 
 - load2D: the odometry edges ``i -> i+1`` (pose index order) are the controls of
   ``models.odometry_motion`` with each edge's covariance; other edges (loop closures) are not used
@@ -18,7 +28,11 @@ chunks; padded steps are exact no-ops).
   priori noise (no tuning on the ground truth): range σ 0.15 m, bearing σ 0.07 rad, alphas
   ``(0.01 m²/m, 0.001 m²/rad, 0.01 rad²/m, 0.01 rad²/rad)``, start at the origin. The map is
   scored against ``Landmark_Groundtruth.dat`` after an SE(2) alignment, with subjects 11 and 17
-  swapped back (their labels are swapped in the dataset; SOURCES.md).
+  swapped back (their labels are swapped in the dataset; SOURCES.md). Consistency on robot 1
+  with these values (known ids): NIS 0.74 per update (expectation 2) and 72 % of the steps in
+  the 95 % χ² band (``nis_band_fraction``): the a priori noise is conservative, mostly in range
+  (σ_r 0.075 m gives 2.09 per update) and no scaling of ``R`` brings the band fraction above
+  ~0.79 (the innovations are heavier-tailed than Gaussian).
 """
 
 from __future__ import annotations
@@ -35,12 +49,20 @@ from ._common import Command, Context, UsageError
 MRCLAM_R_SIGMAS = (0.15, 0.07)
 MRCLAM_ALPHAS = (0.01, 0.001, 0.01, 0.01)
 CHUNK = 2048
+ASSOCIATIONS = ("known", "nn", "jcbb")
 
 
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot", type=int, default=1, help="MRCLAM robot number 1-5 (default 1)")
     p.add_argument("--plot-ellipses", type=float, default=3.0,
                    help="n-sigma of the landmark ellipses in map.png (default 3)")  # fmt: skip
+    p.add_argument("--association", choices=ASSOCIATIONS, default="known",
+                   help="data association: known ids (default), or ids hidden from the filter "
+                   "with nearest neighbour (nn) or joint compatibility (jcbb)")  # fmt: skip
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="process only the first N steps (a prefix of the input)")  # fmt: skip
+    p.add_argument("--slots", type=int, default=None,
+                   help="landmark slots (default: the source's; nn/jcbb: 2x + 5)")  # fmt: skip
 
 
 def _pad_obs(step_of: np.ndarray, z: np.ndarray, ids: np.ndarray, num_steps: int):
@@ -143,6 +165,15 @@ def _from_mrclam(path: pathlib.Path, robot: int, ctx: Context):
     }
 
 
+def _prefix(data: dict[str, Any], n: int) -> dict[str, Any]:
+    """The first ``n`` steps of a prepared input (controls, noise, sightings, times)."""
+    data = dict(data)
+    for k in ("controls", "Q", "z", "ids", "valid", "times", "row_ids"):
+        if data.get(k) is not None:
+            data[k] = data[k][:n]
+    return data
+
+
 def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
@@ -154,7 +185,14 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         raise FileNotFoundError(2, "No such file or directory", str(path))
     if args.robot < 1 or args.robot > 5:
         raise UsageError(f"--robot must be 1-5, got {args.robot}")
+    if args.slots is not None and args.slots < 1:
+        raise UsageError(f"--slots must be >= 1, got {args.slots}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise UsageError(f"--max-steps must be >= 1, got {args.max_steps}")
     data = _from_mrclam(path, args.robot, ctx) if path.is_dir() else _from_load2d(path, ctx)
+    if args.max_steps is not None:
+        data = _prefix(data, args.max_steps)
+    assoc = args.association
 
     controls = jnp.asarray(data["controls"])
     T = controls.shape[0]
@@ -165,9 +203,15 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     else:
         motion = models.odometry_motion
         Q = jnp.asarray(data["Q"])
-    z, ids, valid = jnp.asarray(data["z"]), jnp.asarray(data["ids"]), jnp.asarray(data["valid"])
+    true_ids = data["ids"]
+    hidden = assoc != "known"
+    ids_in = np.full(true_ids.shape, -1, np.int64) if hidden else true_ids  # hidden: no ids at all
+    z, ids, valid = jnp.asarray(data["z"]), jnp.asarray(ids_in), jnp.asarray(data["valid"])
     R = jnp.asarray(data["R"])
-    L = int(data["num_landmarks"])
+    L_src = int(data["num_landmarks"])
+    L = args.slots if args.slots is not None else (2 * L_src + 5 if hidden else L_src)
+    if hidden:
+        ctx.log(f"ekfslam: landmark ids hidden, {assoc} association, {L} slots")
 
     # fixed-size chunks: one compilation, progress between chunks, padded steps are no-ops
     chunk = min(CHUNK, T)
@@ -182,7 +226,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
 
     @jax.jit
     def run_chunk(state, u, q, zz, ii, vv):
-        return filters.run_ekf_slam(motion, state, u, q, zz, ii, vv, R)
+        return filters.run_ekf_slam(motion, state, u, q, zz, ii, vv, R, association=assoc)
 
     b0 = filters.Gaussian(mean=jnp.asarray(data["x0"]), cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8])))
     state = filters.init_slam_state(b0, L)
@@ -192,7 +236,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         state, controls_p[sl], Q_p[sl], z_p[sl], ids_p[sl], valid_p[sl]
     ).compile()
     compile_s = time.perf_counter() - t0
-    means, covs, nis, nup = [], [], [], []
+    means, covs, nis, nup, slots, events = [], [], [], [], [], []
     t0 = time.perf_counter()
     for c in ctx.progress(range(n_chunks), desc="ekfslam"):
         sl = slice(c * chunk, (c + 1) * chunk)
@@ -202,6 +246,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         covs.append(np.asarray(res.pose.cov[1:]))
         nis.append(np.asarray(res.nis))
         nup.append(np.asarray(res.num_updates))
+        slots.append(np.asarray(res.slot))
+        events.append(np.asarray(res.event))
     jax.block_until_ready(state)
     seconds = time.perf_counter() - t0
     mean = np.concatenate(means)[:T]
@@ -209,6 +255,13 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     seen = np.asarray(state.seen)
     lm = np.asarray(state.landmarks)
     lm_cov = np.asarray(state.cov)
+    slot_all, event_all = np.concatenate(slots)[:T], np.concatenate(events)[:T]
+    valid_np = np.asarray(data["valid"])
+    if hidden:
+        score = filters.association_errors(slot_all, event_all, true_ids, valid_np, L)
+        slot_source = score.slot_truth  # the source index of the landmark that created each slot
+    else:
+        slot_source = np.arange(L)
 
     # outputs
     if data["kind"] == "load2d":
@@ -219,7 +272,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     with open(ctx.path("landmarks.csv"), "w") as f:
         f.write("id,x,y\n")
         for k in np.nonzero(seen)[0]:
-            f.write(f"{int(data['landmark_ids'][k])},{lm[k, 0]:.17g},{lm[k, 1]:.17g}\n")
+            lid = int(data["landmark_ids"][slot_source[k]])
+            f.write(f"{lid},{lm[k, 0]:.17g},{lm[k, 1]:.17g}\n")
     result: dict[str, Any] = {
         "input": str(path),
         "steps": int(T),
@@ -228,9 +282,24 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "compile_seconds": compile_s,
         # mean NIS per applied update (a 2-D innovation: 2 when the noise model is right)
         "nis_mean": float(nis_all.sum()) / max(int(nup_all.sum()), 1),
+        "nis_band_fraction": _nis_band_fraction(nis_all, nup_all),
         "updates": int(nup_all.sum()),
         "dropped": int(state.num_dropped),
+        "association": assoc,
     }
+    if hidden:
+        ev = event_all[valid_np]
+        result["association_counts"] = {
+            "sightings": int(ev.size),
+            "updated": int(np.sum(ev == filters.UPDATED)),
+            "initialised": int(np.sum(ev == filters.INITIALISED)),
+            "rejected": int(np.sum(ev == filters.REJECTED)),
+            "dropped": int(np.sum(ev == filters.DROPPED)),
+            "wrong": int(score.wrong),
+            "duplicates": int(score.duplicates),
+        }
+        # (wrong updates + duplicate landmarks) per sighting, against the source's ids
+        result["association_error_rate"] = float(score.error_rate)
 
     import matplotlib
 
@@ -248,7 +317,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     if data["kind"] == "mrclam":
         d = io.swap_mrclam_landmarks(data["data"])
         truth = {int(s): xy for s, xy in zip(d.landmark_subject, d.landmark)}
-        est_ids = data["landmark_ids"][idx]
+        est_ids = data["landmark_ids"][slot_source[idx]]
         have = np.array([int(s) in truth for s in est_ids])
         est = lm[idx][have]
         tru = np.stack([truth[int(s)] for s in est_ids[have]])
@@ -276,6 +345,23 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     plot.save(fig, ctx.path("map.png"))
     ctx.log(f"ekfslam: wrote trajectory.tum, landmarks.csv, map.png into {ctx.out}")
     return result
+
+
+def _nis_band_fraction(nis: np.ndarray, count: np.ndarray) -> float:
+    """Fraction of the steps with ``k >= 1`` updates whose NIS average per update lies in the
+    two-sided 95 % interval of the average of ``k`` independent ``χ²₂`` values (``Σ`` of ``k``
+    NIS ``~ χ²_{2k}``; :func:`jaxslam.metrics.chi2_interval`); about 0.95 when the noise model
+    is right. ``nan`` when no step has an update."""
+    import jax.numpy as jnp
+
+    from .. import metrics
+
+    has = count > 0
+    if not np.any(has):
+        return float("nan")
+    k = count[has].astype(np.float64)
+    band = metrics.chi2_interval(jnp.asarray(k), 2, 0.05)
+    return float(metrics.fraction_inside(jnp.asarray(nis[has] / k), band))
 
 
 COMMAND = Command(

@@ -13,6 +13,11 @@ from ._association import (
     jcbb_host as jcbb_host,
 )
 from ._ekf_slam import (
+    DROPPED as DROPPED,
+    INITIALISED as INITIALISED,
+    PADDED as PADDED,
+    REJECTED as REJECTED,
+    UPDATED as UPDATED,
     EkfSlamResult as EkfSlamResult,
     EkfSlamState as EkfSlamState,
     add_landmark as add_landmark,
@@ -38,6 +43,11 @@ from ._update import (
 )
 
 __all__ = [
+    "DROPPED",
+    "INITIALISED",
+    "PADDED",
+    "REJECTED",
+    "UPDATED",
     "AssociationScore",
     "EkfSlamResult",
     "EkfSlamState",

@@ -12,7 +12,6 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .. import geometry, metrics, models
@@ -125,7 +124,9 @@ def slam_predict(
     A, W = models.jacobians(motion_fn, x, u, w0)
     top = A @ P[:3, :]  # rows of the pose: [A P_xx, A P_xm]
     top = top.at[:, :3].set(_symmetrize(top[:, :3] @ A.T + W @ Q @ W.T))
-    cov = P.at[:3, :].set(top).at[:, :3].set(top.T)
+    zero = jnp.zeros((), jnp.int32)
+    cov = jax.lax.dynamic_update_slice(P, top, (zero, zero))
+    cov = jax.lax.dynamic_update_slice(cov, top.T, (zero, zero))
     mean = state.mean.at[:3].set(motion_fn(x, u, w0))
     return eqx.tree_at(lambda s: (s.mean, s.cov), state, (mean, cov))
 
@@ -155,6 +156,52 @@ def _clip_slot(slot, L: int) -> Array:
     return jnp.clip(jnp.asarray(slot).astype(jnp.int32), 0, L - 1)
 
 
+def _inv2(S: Array) -> tuple[Array, Array]:
+    """Closed-form inverse and determinant of a symmetric 2 × 2 matrix ``[[a, b], [b, c]]``:
+    ``S⁻¹ = [[c, −b], [−b, a]] / det``, ``det = a c − b²`` (no LAPACK call; an exact formula, used
+    for the innovation covariance, which is PD by construction)."""
+    a, b, c = S[0, 0], 0.5 * (S[0, 1] + S[1, 0]), S[1, 1]
+    det = a * c - b * b
+    inv = jnp.stack([jnp.stack([c, -b]), jnp.stack([-b, a])]) / det
+    return inv, det
+
+
+def _update_arrays(mean, P, z, slot, R, valid):
+    """The arithmetic of :func:`slam_update` on bare arrays; returns ``(mean', P', info)``."""
+    dtype = mean.dtype
+    i0 = 3 + 2 * slot
+    zhat, Hx, Hm = _predicted_measurement(mean, slot)
+    Hs = jnp.concatenate([Hx, Hm], axis=1)  # (2, 5)
+    z_safe = jnp.where(valid, z, jax.lax.stop_gradient(zhat))
+    nu = jnp.where(valid, models.range_bearing_residual(z_safe, zhat), jnp.zeros((2,), dtype))
+    Pc = _cols(P, i0)  # P[:, idx], (n, 5)
+    C = Pc @ Hs.T  # P Hᵀ, (n, 2)
+    S = _symmetrize(Hs @ _rows(C, i0) + R)  # H P Hᵀ + R from the 5 rows idx of C
+    Sinv, det = _inv2(S)
+    K = jnp.where(valid, C @ Sinv, jnp.zeros_like(C))  # (n, 2)
+    new_mean = mean + K @ nu
+    new_mean = new_mean.at[2].set(jnp.where(valid, geometry.wrap_angle(new_mean[2]), mean[2]))
+    # Joseph form, expanded: (I − K H) P (I − K H)ᵀ + K R Kᵀ = P − K Cᵀ − C Kᵀ + K S Kᵀ
+    #                                                         = P − ½ (K Fᵀ + F Kᵀ), F = 2C − K S
+    F = 2.0 * C - K @ S
+    # elementwise outer products (one fused pass over P, no n × n dot outputs)
+    KF = K[:, None, 0] * F[None, :, 0] + K[:, None, 1] * F[None, :, 1]
+    FK = F[:, None, 0] * K[None, :, 0] + F[:, None, 1] * K[None, :, 1]
+    new_P = P - 0.5 * (KF + FK)
+    new_P = jnp.where(valid, new_P, P)
+    nis = nu @ Sinv @ nu
+    ll = -0.5 * (nis + jnp.log(det) + jnp.asarray(2 * math.log(2.0 * math.pi), dtype))
+    zero = jnp.zeros((), dtype)
+    info = UpdateInfo(
+        innovation=nu,
+        S=S,
+        nis=jnp.where(valid, nis, zero),
+        log_likelihood=jnp.where(valid, ll, zero),
+        valid=valid,
+    )
+    return new_mean, new_P, info
+
+
 def slam_update(
     state: EkfSlamState,
     z: Float[ArrayLike, "2"],
@@ -167,54 +214,30 @@ def slam_update(
     (initialised) landmark in ``slot``.
 
     ``h(x) = range_bearing(x[:3], x[3+2j : 5+2j])``: only the pose and slot ``j`` columns of
-    ``H`` are non-zero, ``H_s = [H_x H_m]`` (2 × 5, ``jax.jacfwd``). With ``idx`` those 5 columns:
-    ``C = P Hᵀ = P[:, idx] H_sᵀ`` (n × 2), ``S = H_s P[idx, idx] H_sᵀ + R``, ``K = C S⁻¹``
-    (Cholesky solve), ``ν = [Δr, wrap(Δb)]``, ``μ' = μ + K ν`` (θ wrapped), and the Joseph form
-    ``P' = (I − K H) P (I − K H)ᵀ + K R Kᵀ`` evaluated in O(n²) as ``M = P − K Cᵀ``,
-    ``P' = M − (M[:, idx] H_sᵀ) Kᵀ + K R Kᵀ``, symmetrised. The Joseph form was chosen (rather
-    than ``P − K S Kᵀ``) because it is valid for any gain and keeps ``P'`` positive semi-definite
-    under round-off; it is the same arithmetic as filterpy's ``ExtendedKalmanFilter.update``.
+    ``H`` are non-zero, ``H_s = [H_x H_m]`` (2 × 5, ``jax.jacfwd`` w.r.t. those 5 coordinates).
+    With ``idx`` those 5 columns: ``C = P Hᵀ = P[:, idx] H_sᵀ`` (n × 2), ``S = H_s C[idx] + R``
+    (2 × 2, symmetrised), ``K = C S⁻¹`` (closed-form 2 × 2 inverse), ``ν = [Δr, wrap(Δb)]``,
+    ``μ' = μ + K ν`` (θ wrapped), and the Joseph form
 
-    ``valid = False`` (or an unseen ``slot``, which is the caller's to avoid) is an exact no-op
-    when ``valid`` is False: the gain is zeroed, so ``μ`` and ``P`` come back bit-identical.
-    ``R`` is not validated here (:func:`run_ekf_slam` validates it once).
+        ``P' = (I − K H) P (I − K H)ᵀ + K R Kᵀ = P − K Cᵀ − C Kᵀ + K S Kᵀ = P − ½ (K Fᵀ + F Kᵀ)``,
+        ``F = 2 C − K S``,
+
+    an identity for *any* gain ``K`` (no optimal-gain simplification), evaluated as one symmetric
+    rank-2 correction: a single O(n²) pass over ``P``, bit-exactly symmetric. The Joseph form
+    (rather than ``P − K S Kᵀ``) is the same arithmetic as filterpy's
+    ``ExtendedKalmanFilter.update`` and is what the generic :func:`jaxslam.filters.update` uses.
+
+    ``valid = False`` is an exact no-op: the gain is zeroed, so ``μ`` and ``P`` come back
+    bit-identical (an unseen ``slot`` is the caller's to avoid). ``R`` is not validated here
+    (:func:`run_ekf_slam` validates it once).
 
     Returns ``(state, info)`` with :class:`UpdateInfo` (``ν``, ``S``, NIS, log-likelihood).
     Static arguments: none. Batch: ``jax.vmap(slam_update, in_axes=(0, 0, 0, None))``.
     """
     z, R = jnp.asarray(z), jnp.asarray(R)
     valid = jnp.asarray(valid)
-    mean, P = state.mean, state.cov
-    dtype = mean.dtype
     slot = _clip_slot(slot, state.seen.shape[0])
-    i0 = 3 + 2 * slot
-    zhat, Hx, Hm = _predicted_measurement(mean, slot)
-    Hs = jnp.concatenate([Hx, Hm], axis=1)  # (2, 5)
-    z_safe = jnp.where(valid, z, jax.lax.stop_gradient(zhat))
-    nu = jnp.where(valid, models.range_bearing_residual(z_safe, zhat), jnp.zeros((2,), dtype))
-    Pc = _cols(P, i0)  # (n, 5)
-    C = Pc @ Hs.T  # P Hᵀ, (n, 2)
-    S = _symmetrize(Hs @ _rows(Pc, i0) @ Hs.T + R)
-    L = jnp.linalg.cholesky(S)
-    K = jsl.cho_solve((L, True), C.T).T  # (n, 2)
-    K = jnp.where(valid, K, jnp.zeros_like(K))
-    new_mean = mean + K @ nu
-    new_mean = new_mean.at[2].set(jnp.where(valid, geometry.wrap_angle(new_mean[2]), mean[2]))
-    M = P - K @ C.T  # (I − K H) P
-    new_P = M - (_cols(M, i0) @ Hs.T) @ K.T + K @ R @ K.T
-    new_P = jnp.where(valid, _symmetrize(new_P), P)
-    w = jsl.solve_triangular(L, nu, lower=True)
-    nis = jnp.sum(w * w)
-    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
-    ll = -0.5 * (nis + logdet + jnp.asarray(2 * math.log(2.0 * math.pi), dtype))
-    zero = jnp.zeros((), dtype)
-    info = UpdateInfo(
-        innovation=nu,
-        S=S,
-        nis=jnp.where(valid, nis, zero),
-        log_likelihood=jnp.where(valid, ll, zero),
-        valid=valid,
-    )
+    new_mean, new_P, info = _update_arrays(state.mean, state.cov, z, slot, R, valid)
     return eqx.tree_at(lambda s: (s.mean, s.cov), state, (new_mean, new_P)), info
 
 
@@ -232,7 +255,8 @@ def add_landmark(
     ``m = g(x, z) = models.inverse_range_bearing(x, z)`` with ``G_x = ∂g/∂x``, ``G_z = ∂g/∂z``
     (``jax.jacfwd``): ``P_mm = G_x P_xx G_xᵀ + G_z R G_zᵀ``, ``P_m· = G_x P_x·`` (the cross
     covariances with the pose and every initialised landmark), never an isotropic prior. The
-    measurement is used up by the initialisation (it adds no likelihood term). ``O(n)``.
+    measurement is used up by the initialisation (it adds no likelihood term). ``O(n)``
+    arithmetic; the two rows and columns are written by one elementwise select over ``P``.
 
     ``valid = False`` is an exact no-op. Static arguments: none.
     """
@@ -252,8 +276,13 @@ def add_landmark(
     rows = jax.lax.dynamic_update_slice(rows, Pmm, (zero, i0))
     old_rows = jax.lax.dynamic_slice_in_dim(P, i0, 2, axis=0)
     rows = jnp.where(valid, rows, old_rows)
-    P = jax.lax.dynamic_update_slice(P, rows, (i0, zero))
-    P = jax.lax.dynamic_update_slice(P, rows.T, (zero, i0))
+    # write rows/columns i0, i0 + 1 as one elementwise select over P (no in-place update, so
+    # no defensive copy of P where this runs inside a lax.cond)
+    r = jnp.arange(P.shape[0], dtype=i0.dtype)
+    r0, r1 = (r == i0)[:, None], (r == i0 + 1)[:, None]
+    c0, c1 = (r == i0)[None, :], (r == i0 + 1)[None, :]
+    P = jnp.where(r0, rows[None, 0], jnp.where(r1, rows[None, 1], P))
+    P = jnp.where(c0, rows[0][:, None], jnp.where(c1, rows[1][:, None], P))
     new_m = jnp.where(valid, m, _landmark(mean, slot))
     mean = jax.lax.dynamic_update_slice(mean, new_m, (i0,))
     seen = state.seen.at[slot].set(state.seen[slot] | valid)
@@ -281,9 +310,8 @@ def _mahalanobis_all(state: EkfSlamState, z: Array, R: Array):
     def one(hx, hm, pxm, pmm, v):
         cross = hx @ pxm @ hm.T
         S = hx @ Pxx @ hx.T + cross + cross.T + hm @ pmm @ hm.T + R
-        Lc = jnp.linalg.cholesky(_symmetrize(S))
-        w = jsl.solve_triangular(Lc, v, lower=True)
-        return jnp.sum(w * w)
+        Sinv, det = _inv2(_symmetrize(S))
+        return jnp.where(det > 0, v @ Sinv @ v, jnp.inf)
 
     d2 = jax.vmap(one)(Hx, Hm, Pxm, Pmm, nu)
     d2 = jnp.where(state.seen & jnp.isfinite(d2), d2, jnp.inf)
@@ -291,10 +319,27 @@ def _mahalanobis_all(state: EkfSlamState, z: Array, R: Array):
 
 
 def _process(state, z, slot, do_update, do_init, source_id, R):
-    """Apply one measurement as an update of ``slot`` or as the initialisation of ``slot``."""
-    s1, info = slam_update(state, z, slot, R, valid=do_update)
-    s2 = add_landmark(s1, z, slot, R, valid=do_init, source_id=source_id)
-    return s2, info
+    """Apply one measurement as an update of ``slot`` (``do_update``) or as the initialisation of
+    ``slot`` (``do_init``; never both), else nothing. A ``lax.cond``: one run executes only the
+    branch it needs (under ``vmap`` with a batched predicate both run and are selected)."""
+    dtype = state.mean.dtype
+
+    def upd(s):
+        return slam_update(s, z, slot, R, valid=do_update)
+
+    def ini(s):
+        s2 = add_landmark(s, z, slot, R, valid=do_init, source_id=source_id)
+        zero = jnp.zeros((), dtype)
+        info = UpdateInfo(
+            innovation=jnp.zeros((2,), dtype),
+            S=R.astype(dtype),
+            nis=zero,
+            log_likelihood=zero,
+            valid=jnp.zeros((), bool),
+        )
+        return s2, info
+
+    return jax.lax.cond(do_init, ini, upd, state)
 
 
 def _first_free(seen: Array) -> tuple[Array, Array]:
@@ -410,6 +455,11 @@ def run_ekf_slam(
 
     Differentiable (``jax.grad`` of ``total_log_likelihood``) in ``initial``, ``controls``,
     ``Q``, ``z`` and ``R`` for fixed association decisions (the decisions pass no gradient).
+
+    Cost per measurement: one O(n²) pass over ``P`` for an update (:func:`slam_update`), an O(n)
+    row/column write plus one select pass for an initialisation (:func:`add_landmark`), chosen by
+    a ``lax.cond`` (a single run executes one branch; under ``vmap`` both run and are selected),
+    and O(n) for the prediction (:func:`slam_predict`).
 
     Static arguments: ``motion_fn``, ``max_landmarks``, ``association``, ``max_jcbb_nodes``;
     shapes. Batch over Monte Carlo runs: ``jax.vmap(lambda r: run_ekf_slam(f, b0, r.odometry,
