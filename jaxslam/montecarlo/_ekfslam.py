@@ -12,7 +12,6 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Int
 
 from .. import filters, geometry, models, sim
-from ..filters._ekf_slam import INITIALISED, UPDATED
 from ._evaluate import RunStats, _safe_nees
 
 _ASSOCIATIONS = ("known", "nn", "jcbb")
@@ -50,8 +49,8 @@ def association_counts(
         s, e, tid, ok, clutter = x
         s_c = jnp.clip(s, 0, L - 1)
         t_c = jnp.clip(tid, 0, M - 1)
-        upd = ok & (e == UPDATED)
-        ini = ok & (e == INITIALISED)
+        upd = ok & (e == filters.UPDATED)
+        ini = ok & (e == filters.INITIALISED)
         wrong = wrong + (upd & (clutter | (owner[s_c] != tid))).astype(jnp.int32)
         dup = dup + (ini & ~clutter & owned[t_c]).astype(jnp.int32)
         new_owner = jnp.where(clutter, -2, tid)
