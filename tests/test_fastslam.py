@@ -193,6 +193,7 @@ def _labelled_set(log_weights):
         trajectories=jnp.broadcast_to(lab[:, None, None], (n, 5, 3)),
         step_index=jnp.asarray(2, jnp.int32),
         num_resamples=jnp.asarray(0, jnp.int32),
+        motion_since_update=jnp.zeros(2),
     )
 
 
@@ -314,47 +315,42 @@ def test_bad_input_is_a_clear_error(laser_run):
 
 @pytest.mark.slow
 def test_intel_raw_prefix_against_gmapping(datasets):
-    """First 150 scans of Intel raw, 10 particles at 10 cm. Measured (seeds 0-3): relation error
-    to GMapping's matched poses 0.066-0.086 m / 0.62-0.83 deg (odometry: 0.62 m / 15.3 deg)."""
+    """First 200 scans of Intel raw (the robot drives from scan ~25), 10 particles at 10 cm, the
+    CLI's GMapping-style configuration (kernel score, 0.5 m / 0.25 rad updates, matching in
+    between), float32. Relation error to GMapping's matched poses over the 9 matched scans must
+    meet the issue's bound (0.10 m / 2 deg) and beat raw odometry by a wide margin."""
+    from jaxslam.cli._fastslam import fastslam_params
+
     d = datasets / "laser"
     log = io.read_carmen(d / "intel-mrpt-raw.log.gz")
     gm = io.read_gfs_matches(d / "intel-mrpt-raw_gfs_matches.txt")
-    S, fr = 150, log.front
-    odo_pose = jnp.asarray(fr.odom_pose[:S])
+    S, fr = 200, log.front
+    odo_pose = jnp.asarray(fr.odom_pose[:S], jnp.float32)
     prev = jnp.concatenate([odo_pose[:1], odo_pose[:-1]], axis=0)
     inc = jax.vmap(geometry.between)(prev, odo_pose)  # increment ending at each scan (0 first)
-    spec = grid.spec_from_poses(fr.odom_pose[:S], resolution=0.1, max_range=10.0, margin=2.0)
-    r_max = float(fr.max_range[0])
-    params = fastslam.FastSlamParams(
-        spec=spec,
-        angles=fr.angles[0],
-        odometry_cov=np.diag([0.02, 0.02, 0.01]) ** 2,
-        mapping=grid.MappingParams(max_range=r_max, usable_range=10.0),
-        likelihood=grid.LikelihoodFieldParams(sigma_hit=0.1, max_range=r_max),
-        num_iterations=10,
-        match_range=8.0,
-        max_distance=1.0,
-        likelihood_scale=0.1,
-    )
+    spec = grid.spec_from_poses(fr.odom_pose[:S], resolution=0.1, max_range=15.0, margin=2.0)
+    params = fastslam_params(fr, spec, 10)
     p0 = fastslam.init_particles(10, odo_pose[0], spec, S)
-    res = fastslam.run(p0, inc, fr.ranges[:S], key=jr.key(0), params=params)
-    traj = np.asarray(res.trajectory)
+    z = jnp.asarray(fr.ranges[:S], jnp.float32)
+    res = fastslam.run(p0, inc, z, key=jr.key(0), params=params, check_extent=False)
+    traj = np.asarray(res.trajectory, np.float64)
     assert np.all(np.isfinite(traj)) and np.all(np.isfinite(np.asarray(res.map)))
+    assert 0 < int(np.sum(np.asarray(res.updated))) < S
     sel = gm.raw_index < S
     ri, ref = gm.raw_index[sel], jnp.asarray(gm.pose[sel])
-    assert len(ri) == 6
+    assert len(ri) >= 8
     rel = jax.vmap(geometry.between)(ref[:-1], ref[1:])
     i, j = jnp.asarray(ri[:-1]), jnp.asarray(ri[1:])
     e = metrics.relation_error(jnp.asarray(traj), i, j, rel)
-    e_odo = metrics.relation_error(odo_pose, i, j, rel)
+    e_odo = metrics.relation_error(jnp.asarray(fr.odom_pose[:S]), i, j, rel)
     print(
         f"intel prefix relation error: {float(e.translation_mean):.3f} m "
         f"{np.degrees(float(e.rotation_mean)):.2f} deg (odometry "
         f"{float(e_odo.translation_mean):.3f} m {np.degrees(float(e_odo.rotation_mean)):.2f} deg)"
     )
-    assert float(e.translation_mean) < 0.12
-    assert np.degrees(float(e.rotation_mean)) < 1.5
-    assert float(e.translation_mean) < 0.25 * float(e_odo.translation_mean)
+    assert float(e.translation_mean) <= 0.10
+    assert np.degrees(float(e.rotation_mean)) <= 2.0
+    assert float(e.translation_mean) < 0.3 * float(e_odo.translation_mean)
 
 
 def test_grid_too_small_fails_clearly_or_reports(laser_run):
@@ -387,3 +383,165 @@ def test_grid_too_small_fails_clearly_or_reports(laser_run):
     expected = np.sum(outside & (Z < float(run.max_range)), axis=1)
     assert expected[0] > 0
     np.testing.assert_array_equal(np.asarray(res.hits_outside), expected)
+
+
+# --------------------------------------------------------------------------- GMapping kernel score
+
+
+def _np_kernel_score(g, origin, res, pose, ranges, angles, k, sigma, lsig, null, thr):
+    """GMapping's ScanMatcher::likelihoodAndScore written as loops over beams and kernel cells
+    (cell centres instead of GMapping's mean hit point; the oracle of ``kernel_score``)."""
+    H, W = g.shape
+    occ = lambda r, c: 0 <= r < H and 0 <= c < W and g[r, c] > thr
+    s = l = 0.0
+    for rng, a in zip(ranges, angles):
+        if not np.isfinite(rng) or rng < 0:
+            continue
+        ux, uy = np.cos(pose[2] + a), np.sin(pose[2] + a)
+        ex, ey = pose[0] + rng * ux, pose[1] + rng * uy
+        row, col = int(np.floor((ey - origin[1]) / res)), int(np.floor((ex - origin[0]) / res))
+        br, bc = -int(np.round(np.sqrt(2) * uy)), -int(np.round(np.sqrt(2) * ux))
+        best = None
+        for dr in range(-k, k + 1):
+            for dc in range(-k, k + 1):
+                r, c = row + dr, col + dc
+                if occ(r, c) and not occ(r + br, c + bc):
+                    cx, cy = origin[0] + (c + 0.5) * res, origin[1] + (r + 0.5) * res
+                    d2 = (ex - cx) ** 2 + (ey - cy) ** 2
+                    best = d2 if best is None else min(best, d2)
+        if best is not None:
+            s += np.exp(-best / sigma)
+            l += -best / lsig
+        else:
+            l += null / lsig
+    return s, l
+
+
+def test_kernel_score_matches_loop_oracle(getkey):
+    rng = np.random.default_rng(4)
+    spec = grid.GridSpec(origin=np.array([-0.3, 0.2]), resolution=0.1, shape=(14, 17))
+    g = np.where(rng.random(spec.shape) < 0.25, 1.5, -0.7) * rng.random(spec.shape)
+    angles = np.linspace(-np.pi, np.pi, 23, endpoint=False)
+    score = jax.jit(fastslam.kernel_score, static_argnames="kernel_size")
+    matched = []
+    for k in (0, 2):
+        for _ in range(3):
+            pose = np.array([0.5 + rng.random(), 0.9 + rng.random(), rng.uniform(-3, 3)])
+            z = rng.uniform(0.0, 1.2, angles.shape)
+            z[3], z[7] = np.nan, -1.0  # ignored beams
+            kw = dict(sigma=0.05, likelihood_sigma=0.075, null_likelihood=-0.5)
+            s, l = score(
+                jnp.asarray(g), spec, pose, z, angles, kernel_size=k, occupied_threshold=0.3, **kw
+            )
+            s_ref, l_ref = _np_kernel_score(
+                g, (-0.3, 0.2), 0.1, pose, z, angles, k, 0.05, 0.075, -0.5, 0.3
+            )
+            np.testing.assert_allclose([float(s), float(l)], [s_ref, l_ref], rtol=1e-9, atol=1e-9)
+            matched.append(s_ref > 0)
+    assert sum(matched) >= 4  # beams matched in most cases (the comparison is not vacuous)
+
+
+def test_kernel_score_free_cell_rule():
+    """A wall cell matches a beam only when the cell in front of it (toward the sensor) is not
+    occupied: a two-cell-thick wall matches only at its front face."""
+    spec = grid.GridSpec(origin=np.array([0.0, 0.0]), resolution=0.1, shape=(5, 10))
+    g = np.zeros(spec.shape)
+    g[:, 5] = 2.0  # wall at x in [0.5, 0.6)
+    pose = np.array([0.05, 0.25, 0.0])
+    one = jax.jit(
+        lambda g, r: fastslam.kernel_score(g, spec, pose, r[None], jnp.zeros(1), kernel_size=0)
+    )
+    s, l = one(g, 0.5)
+    np.testing.assert_allclose(float(s), 1.0, rtol=1e-12)  # endpoint at the cell's centre
+    np.testing.assert_allclose(float(l), 0.0, atol=1e-12)
+    g2 = g.copy()
+    g2[:, 4] = 2.0  # thicker wall: the cell x in [0.5, 0.6) is now behind an occupied cell
+    s2, l2 = one(g2, 0.5)
+    assert float(s2) == 0.0
+    np.testing.assert_allclose(float(l2), -0.5 / 0.075, rtol=1e-12)
+    s3, _ = one(g2, 0.38)  # the front face (x in [0.4, 0.5)) matches, 2 cm off its centre
+    np.testing.assert_allclose(float(s3), np.exp(-(0.02**2) / 0.05), rtol=1e-9)
+
+
+# --------------------------------------------------------------------------- GMapping options
+
+
+def test_update_gating_maps_only_after_enough_motion(laser_run):
+    """update_distance / update_angle: with exact odometry and one particle, the map equals
+    known-pose mapping of exactly the scans a NumPy accumulation of |(dx, dy)| and |dθ| selects."""
+    run = laser_run
+    T = 40
+    params = _params(
+        run,
+        odometry_cov=jnp.zeros((3, 3)),
+        num_iterations=0,
+        scorer="kernel",
+        update_distance=0.3,
+        update_angle=0.2,
+    )
+    p0 = fastslam.init_particles(1, run.poses[0], SPEC, T)
+    res = fastslam.run(p0, run.increments[:T], run.scans[:T], key=jr.key(2), params=params)
+    inc = np.asarray(run.increments[:T])
+    expected, d, a = [], 0.0, 0.0
+    for t in range(T):
+        d += np.hypot(inc[t, 0], inc[t, 1])
+        a += abs(inc[t, 2])
+        up = t == 0 or d >= 0.3 or a >= 0.2
+        expected.append(up)
+        if up:
+            d = a = 0.0
+    expected = np.array(expected)
+    np.testing.assert_array_equal(np.asarray(res.updated), expected)
+    assert 3 < expected.sum() < T - 3
+    mapping = grid.MappingParams(max_range=run.max_range, usable_range=8.0)
+    sel = np.flatnonzero(expected)
+    ref = grid.build_map(SPEC, run.poses[1:][sel], run.scans[sel], run.beam_angles, mapping)
+    np.testing.assert_allclose(np.asarray(res.map), np.asarray(ref), atol=1e-12)
+    np.testing.assert_allclose(res.trajectory, run.poses[1 : T + 1], atol=1e-9)
+
+
+def test_motion_noise_standard_deviations(getkey):
+    """GMapping's drawFromMotion: per-axis standard deviations srr|dx| + str|dθ| + 0.3 srr|dy|,
+    srr|dy| + str|dθ| + 0.3 srr|dx| and stt|dθ| + srt|(dx, dy)| on the increment."""
+    spec = grid.GridSpec(origin=np.array([-1.0, -1.0]), resolution=0.5, shape=(4, 4))
+    noise = (0.1, 0.2, 0.05, 0.3)
+    params = fastslam.FastSlamParams(
+        spec=spec,
+        angles=jnp.zeros(1),
+        odometry_cov=jnp.zeros((3, 3)),
+        mapping=grid.MappingParams(usable_range=0.5),
+        num_iterations=0,
+        scorer="kernel",
+        motion_noise=noise,
+        resample_threshold=0.0,
+    )
+    n = 20000
+    u = jnp.array([0.4, -0.2, 0.3])
+    p0 = fastslam.init_particles(n, jnp.zeros(3), spec, 1)
+    step = jax.jit(lambda p, k: fastslam.step(p, u, jnp.array([jnp.nan]), key=k, params=params))
+    out, _ = step(p0, getkey())
+    # From the origin with theta = 0, x' = u + w (up to the wrap of theta).
+    w = np.asarray(out.poses) - np.asarray(u)
+    srr, srt, s_tr, stt = noise
+    dx, dy, dt = 0.4, 0.2, 0.3
+    want = [
+        srr * dx + s_tr * dt + 0.3 * srr * dy,
+        srr * dy + s_tr * dt + 0.3 * srr * dx,
+        stt * dt + srt * np.hypot(dx, dy),
+    ]
+    np.testing.assert_allclose(w.std(axis=0), want, rtol=0.03)  # 3 sigma of a 20000 sample std
+    np.testing.assert_allclose(w.mean(axis=0), 0.0, atol=4 * max(want) / np.sqrt(n))
+
+
+def test_bad_gmapping_options_are_clear_errors(laser_run):
+    run = laser_run
+    with pytest.raises(ValueError, match="scorer"):
+        _params(run, scorer="beam")
+    with pytest.raises(ValueError, match="motion_noise"):
+        _params(run, motion_noise=(0.1, 0.2, -0.1, 0.2))
+    with pytest.raises(ValueError, match="motion_noise"):
+        _params(run, motion_noise=(0.1, 0.2))
+    with pytest.raises(ValueError, match="update_distance"):
+        _params(run, update_distance=-1.0)
+    with pytest.raises(ValueError, match="kernel_size"):
+        _params(run, kernel_size=-1)

@@ -2,10 +2,12 @@
 
 :class:`ParticleSet` (poses, log-weights, stacked ``(N, H, W)`` grids, ``(N, T, 3)`` paths),
 :func:`init_particles`, :func:`step` / :func:`run` (odometry sampling, scan-matched proposal by
-:func:`match_scan` on a local distance map, likelihood-field weights, mapping, systematic
-resampling when ``N_eff < N/2``), :func:`best_particle`.
+:func:`match_scan` on a local distance map or GMapping's :func:`kernel_score` on the raw grid,
+likelihood weights, mapping, systematic resampling when ``N_eff < N/2``; optional GMapping-style
+motion-proportional noise and 0.5 m / 0.25 rad update gating), :func:`best_particle`.
 """
 
+from ._kernel import kernel_score as kernel_score
 from ._particles import (
     ParticleSet as ParticleSet,
     best_particle as best_particle,
@@ -32,6 +34,7 @@ __all__ = [
     "best_particle",
     "effective_sample_size",
     "init_particles",
+    "kernel_score",
     "local_distance_map",
     "match_scan",
     "normalize_log_weights",

@@ -37,6 +37,9 @@ class ParticleSet(eqx.Module):
             ``>= step_index`` are not written yet and hold the initial pose).
         step_index: number of scans processed so far (int32 scalar).
         num_resamples: how many times the set was resampled (int32 scalar).
+        motion_since_update: ``(2,)`` odometry travelled and turned (summed ``|(dx, dy)|`` in m
+            and ``|dθ|`` in rad) since the last scan that was matched and mapped (see
+            ``FastSlamParams.update_distance``); zeros at the start.
     """
 
     poses: Float[Array, "num_particles 3"]
@@ -45,6 +48,7 @@ class ParticleSet(eqx.Module):
     trajectories: Float[Array, "num_particles num_scans 3"]
     step_index: Int[Array, ""]
     num_resamples: Int[Array, ""]
+    motion_since_update: Float[Array, "2"]
 
     @property
     def num_particles(self) -> int:
@@ -86,6 +90,7 @@ def init_particles(
         trajectories=jnp.broadcast_to(pose0, (n, num_scans, 3)),
         step_index=jnp.zeros((), jnp.int32),
         num_resamples=jnp.zeros((), jnp.int32),
+        motion_since_update=jnp.zeros((2,), dtype),
     )
 
 

@@ -82,6 +82,7 @@ def resample(
             trajectories=p.trajectories[idx],
             step_index=p.step_index,
             num_resamples=p.num_resamples + 1,
+            motion_since_update=p.motion_since_update,
         )
 
     def no(p: ParticleSet) -> ParticleSet:

@@ -11,6 +11,14 @@ One step per laser scan (GMapping's loop, Grisetti et al. 2007):
 4. map: :func:`jaxslam.grid.integrate_scan` of the scan into ``m_i`` at ``x_i'``;
 5. systematic resampling when ``N_eff < N/2`` (:func:`resample`).
 
+GMapping's options (Grisetti et al. 2007 and its code): ``scorer="kernel"`` scores a scan by the
+nearest occupied cell in a small kernel around each endpoint on the particle's raw grid
+(:func:`kernel_score`, no distance map); ``motion_noise`` makes the sampling noise proportional to
+the motion; ``update_distance``/``update_angle`` run steps 2-5 only after enough motion (the other
+scans only move the particles, and with ``match_between_updates`` also match them against their
+unchanged maps), which is what keeps the number of map updates and resamplings - and so the
+particle depletion before a loop closes - low on a log with ~0.2 m between scans.
+
 Distance maps. Steps 2-3 need the distance map of each particle's map. A full
 :func:`jaxslam.grid.distance_transform` of every particle's map per scan costs
 ``O(N H W m)``; instead each step transforms only a **local window** around the sampled pose,
@@ -38,6 +46,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .. import geometry, grid, models
 from .._types import PRNGKey
 from ..sim._checks import check_value, concrete
+from ._kernel import kernel_score
 from ._particles import ParticleSet, best_particle, effective_sample_size, normalize_log_weights
 from ._resample import resample
 
@@ -72,9 +81,33 @@ class FastSlamParams(eqx.Module):
             weighting, and it sets the local distance window.
         max_distance: static cap of the distance map (and the distance of endpoints off it), m.
         resample_threshold: static; resample when ``N_eff < resample_threshold * N``.
+        scorer: static, how a scan is scored against a particle's map: ``"field"`` (the
+            likelihood field of a local distance map, :func:`local_distance_map`) or
+            ``"kernel"`` (GMapping's nearest occupied cell in a small kernel on the raw grid,
+            :func:`kernel_score`: no distance transform; the hill climber maximises ``s``, the
+            weight uses ``l``).
+        kernel_size: static ``k`` of the ``"kernel"`` scorer (a ``(2k + 1)²`` search).
+        match_sigma, likelihood_sigma, null_likelihood: ``σ``, ``σ_l`` (m²) and ``ν`` of the
+            ``"kernel"`` scorer (GMapping's ``sigma`` 0.05, ``lsigma`` 0.075, -0.5).
+        motion_noise: ``(4,)`` GMapping's motion-proportional noise ``(srr, srt, str, stt)``:
+            the increment ``u = (dx, dy, dθ)`` gets independent Gaussian noise with standard
+            deviations ``σ_x = srr |dx| + str |dθ| + 0.3 srr |dy|``, ``σ_y = srr |dy| + str |dθ|
+            + 0.3 srr |dx|``, ``σ_θ = stt |dθ| + srt |(dx, dy)|`` (``MotionModel::drawFromMotion``),
+            added to the constant ``odometry_cov`` noise. Default zeros.
+        update_distance, update_angle: static (m, rad). The scan is matched, weighted and mapped
+            only when the odometry travelled ``>= update_distance`` or turned ``>=
+            update_angle`` (summed ``|(dx, dy)|`` and ``|dθ|``) since the last such update, or at
+            the first scan (GMapping's ``linearUpdate``/``angularUpdate``); other scans only
+            move the particles with the motion model and record their poses. ``0`` and ``0``
+            (default): every scan.
+        match_between_updates: static; with update gating, also scan-match the particles at
+            the scans in between (against their unchanged maps; no weighting, mapping or
+            resampling there), so that every recorded pose is a matched one.
 
     Static fields: ``spec``'s shape and resolution, ``num_iterations``, ``match_range``,
-    ``max_distance``, ``resample_threshold`` (and ``mapping``'s static fields).
+    ``max_distance``, ``resample_threshold``, ``scorer``, ``kernel_size``,
+    ``update_distance``, ``update_angle``, ``match_between_updates`` (and ``mapping``'s static
+    fields).
     """
 
     spec: grid.GridSpec
@@ -89,6 +122,15 @@ class FastSlamParams(eqx.Module):
     match_range: float = eqx.field(static=True, converter=float, default=8.0)
     max_distance: float = eqx.field(static=True, converter=float, default=1.0)
     resample_threshold: float = eqx.field(static=True, converter=float, default=0.5)
+    scorer: str = eqx.field(static=True, default="field")
+    kernel_size: int = eqx.field(static=True, default=1)
+    match_sigma: Float[Array, ""] = eqx.field(converter=_arr, default=0.05)
+    likelihood_sigma: Float[Array, ""] = eqx.field(converter=_arr, default=0.075)
+    null_likelihood: Float[Array, ""] = eqx.field(converter=_arr, default=-0.5)
+    motion_noise: Float[Array, "4"] = eqx.field(converter=_arr, default=(0.0, 0.0, 0.0, 0.0))
+    update_distance: float = eqx.field(static=True, converter=float, default=0.0)
+    update_angle: float = eqx.field(static=True, converter=float, default=0.0)
+    match_between_updates: bool = eqx.field(static=True, default=False)
 
     def __check_init__(self):
         if self.angles.ndim != 1 or self.angles.shape[0] < 1:
@@ -120,6 +162,22 @@ class FastSlamParams(eqx.Module):
                 raise ValueError(f"{name} must be a positive finite number, got {v}")
         if not 0.0 <= self.resample_threshold <= 1.0:
             raise ValueError(f"resample_threshold must be in [0, 1], got {self.resample_threshold}")
+        if self.scorer not in ("field", "kernel"):
+            raise ValueError(f"scorer must be 'field' or 'kernel', got {self.scorer!r}")
+        if not (isinstance(self.kernel_size, int) and self.kernel_size >= 0):
+            raise ValueError(f"kernel_size must be an int >= 0, got {self.kernel_size!r}")
+        if self.motion_noise.shape != (4,):
+            raise ValueError(
+                "motion_noise must have shape (4,) as (srr, srt, str, stt), "
+                f"got {self.motion_noise.shape}"
+            )
+        check_value("motion_noise", self.motion_noise, lambda v: np.all(v >= 0), ">= 0")
+        check_value("match_sigma", self.match_sigma, lambda v: v > 0, "> 0")
+        check_value("likelihood_sigma", self.likelihood_sigma, lambda v: v > 0, "> 0")
+        for name in ("update_distance", "update_angle"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
 
 
 class StepInfo(eqx.Module):
@@ -130,13 +188,16 @@ class StepInfo(eqx.Module):
         resampled: whether the set was resampled.
         log_likelihood: ``(N,)`` ``log p(z | x_i', m_i)`` of each particle's final pose.
         hits_outside: ``(N,)`` returns of the scan whose endpoint from ``x_i'`` is off the grid
-            (lost by the mapping: the grid is too small).
+            (lost by the mapping: the grid is too small; 0 on scans that were not mapped).
+        updated: whether the scan was matched, weighted and mapped (see
+            ``FastSlamParams.update_distance``); on other scans ``log_likelihood`` is 0.
     """
 
     n_eff: Float[Array, ""]
     resampled: Bool[Array, ""]
     log_likelihood: Float[Array, " num_particles"]
     hits_outside: Int[Array, " num_particles"]
+    updated: Bool[Array, ""]
 
 
 class FastSlamResult(eqx.Module):
@@ -153,6 +214,7 @@ class FastSlamResult(eqx.Module):
             would be mapped as occupied (a return within ``mapping.usable_range``) but fall
             outside the grid at each scan (they are dropped by the mapping).
         fits: ``all(hits_outside == 0)``: no obstacle was lost off the map's border.
+        updated: ``(T,)`` whether each scan was matched, weighted and mapped.
     """
 
     particles: ParticleSet
@@ -163,6 +225,7 @@ class FastSlamResult(eqx.Module):
     resampled: Bool[Array, " num_scans"]
     hits_outside: Int[Array, " num_scans"]
     fits: Bool[Array, ""]
+    updated: Bool[Array, " num_scans"]
 
 
 def _hits_outside(
@@ -228,6 +291,14 @@ def match_scan(
         raise ValueError(f"num_iterations must be an int >= 0, got {num_iterations!r}")
     D = jnp.asarray(dist_map).astype(dtype)
     score_fn = lambda x: grid.likelihood_field_log_prob(D, spec, x, ranges, angles, params)
+    return _hill_climb(score_fn, pose, step, num_iterations)
+
+
+def _hill_climb(score_fn, pose: Array, step: Array, num_iterations: int) -> tuple[Array, Array]:
+    """Fixed-iteration hill climbing of ``score_fn`` over the 6 axis neighbours (see
+    :func:`match_scan`)."""
+    dtype = pose.dtype
+    step = step.astype(dtype)
     score0 = score_fn(pose)
     eye = jnp.eye(3, dtype=dtype)
 
@@ -301,9 +372,12 @@ def step(
 ) -> tuple[ParticleSet, StepInfo]:
     """One grid-FastSLAM update with the odometry increment ``u`` that ends at the scan ``z``.
 
-    ``x_i' = match(x_i ⊕ (u + w_i))``, ``w_i ~ N(0, Q)``;
-    ``log w_i <- log w_i + λ log p(z | x_i', m_i)`` then normalised; ``m_i <- integrate(m_i, x_i',
-    z)``; trajectory row ``step_index`` ``<- x_i'``; resample when ``N_eff < threshold N``.
+    ``x_i' = match(x_i ⊕ (u + w_i))``, ``w_i ~ N(0, Q + diag(σ(u))²)`` (``σ(u)`` from
+    ``params.motion_noise``); ``log w_i <- log w_i + λ log p(z | x_i', m_i)`` then normalised;
+    ``m_i <- integrate(m_i, x_i', z)``; trajectory row ``step_index`` ``<- x_i'``; resample when
+    ``N_eff < threshold N``. With update gating (``params.update_distance``/``update_angle``)
+    a scan before enough motion only sets ``x_i' = x_i ⊕ (u + w_i)`` (matched against the
+    unchanged map with ``match_between_updates``) and records it; the gate is a ``lax.cond``.
     See the module docstring for the local distance maps. A concrete ``step_index`` past the
     last trajectory row is a ``ValueError``; under ``jit`` such a row write is dropped (``run``
     checks the row count before it starts).
@@ -355,27 +429,74 @@ def step(
     k_motion, k_resample = jr.split(key)
     L = _noise_factor(params.odometry_cov.astype(dtype))
     w = jr.normal(k_motion, (n, 3), dtype) @ L.T
-    sampled = jax.vmap(models.odometry_motion, in_axes=(0, None, 0))(poses, u, w)
-
-    lf = eqx.tree_at(
-        lambda p: p.max_distance, params.likelihood, jnp.asarray(params.max_distance, dtype)
+    srr, srt, s_tr, stt = (params.motion_noise[i].astype(dtype) for i in range(4))
+    adx, ady, adt = jnp.abs(u[0]), jnp.abs(u[1]), jnp.abs(u[2])
+    dist = jnp.sqrt(u[0] ** 2 + u[1] ** 2)
+    sigma = jnp.stack(
+        [
+            srr * adx + s_tr * adt + 0.3 * srr * ady,
+            srr * ady + s_tr * adt + 0.3 * srr * adx,
+            stt * adt + srt * dist,
+        ]
     )
-    z_match = jnp.where(z <= params.match_range, z, jnp.full_like(z, jnp.nan))
+    w = w + jr.normal(jr.fold_in(k_motion, 1), (n, 3), dtype) * sigma[None, :]
+    sampled = jax.vmap(models.odometry_motion, in_axes=(0, None, 0))(poses, u, w)
+    t = particles.step_index
+    moved = particles.motion_since_update.astype(dtype) + jnp.stack([dist, adt])
+    moved_set = ParticleSet(
+        poses=sampled,
+        log_weights=particles.log_weights,
+        grids=particles.grids,
+        trajectories=particles.trajectories.at[:, t].set(sampled, mode="drop"),
+        step_index=t + 1,
+        num_resamples=particles.num_resamples,
+        motion_since_update=moved,
+    )
+    use = z <= params.match_range
+    if params.scorer == "kernel":  # no-return readings have no endpoint to match
+        use = use & (z < params.mapping.max_range.astype(dtype))
+    z_match = jnp.where(use, z, jnp.full_like(z, jnp.nan))
 
-    def propose(g, x):
-        D, local = local_distance_map(g, x, params)
-        x, s = match_scan(
-            D,
-            local,
-            x,
-            z_match,
-            angles,
-            lf,
-            step=params.match_step,
-            num_iterations=params.num_iterations,
+    def update(_: ParticleSet) -> tuple[ParticleSet, StepInfo]:
+        return _update(particles, sampled, z, z_match, angles, k_resample, params)
+
+    def skip(p: ParticleSet) -> tuple[ParticleSet, StepInfo]:
+        zero = jnp.zeros((n,), dtype)
+        if params.match_between_updates and params.num_iterations > 0:
+            x, _ = jax.vmap(_proposal(z_match, angles, params))(p.grids, p.poses)
+            p = eqx.tree_at(
+                lambda q: (q.poses, q.trajectories),
+                p,
+                (x, particles.trajectories.at[:, t].set(x, mode="drop")),
+            )
+        info = StepInfo(
+            n_eff=effective_sample_size(p.log_weights),
+            resampled=jnp.zeros((), bool),
+            log_likelihood=zero,
+            hits_outside=jnp.zeros((n,), jnp.int32),
+            updated=jnp.zeros((), bool),
         )
-        return x, s
+        return p, info
 
+    if params.update_distance == 0.0 and params.update_angle == 0.0:
+        return update(moved_set)
+    do = (t == 0) | (moved[0] >= params.update_distance) | (moved[1] >= params.update_angle)
+    return jax.lax.cond(do, update, skip, moved_set)
+
+
+def _update(
+    particles: ParticleSet,
+    sampled: Array,
+    z: Array,
+    z_match: Array,
+    angles: Array,
+    k_resample: PRNGKey,
+    params: FastSlamParams,
+) -> tuple[ParticleSet, StepInfo]:
+    """Match, weight, map and (maybe) resample at the sampled poses (see :func:`step`)."""
+    spec = params.spec
+    dtype = sampled.dtype
+    propose = _proposal(z_match, angles, params)
     new_poses, loglik = jax.vmap(propose)(particles.grids, sampled)
     lw = normalize_log_weights(
         particles.log_weights + params.likelihood_scale.astype(dtype) * loglik
@@ -392,11 +513,61 @@ def step(
         trajectories=traj,
         step_index=t + 1,
         num_resamples=particles.num_resamples,
+        motion_since_update=jnp.zeros((2,), dtype),
     )
     n_eff = effective_sample_size(lw)
     outside = jax.vmap(lambda x: _hits_outside(spec, x, z, angles, params.mapping))(new_poses)
+    outside = outside.astype(jnp.int32)
     out, did = resample(updated, key=k_resample, threshold=params.resample_threshold)
-    return out, StepInfo(n_eff=n_eff, resampled=did, log_likelihood=loglik, hits_outside=outside)
+    info = StepInfo(
+        n_eff=n_eff,
+        resampled=did,
+        log_likelihood=loglik,
+        hits_outside=outside,
+        updated=jnp.ones((), bool),
+    )
+    return out, info
+
+
+def _proposal(z_match: Array, angles: Array, params: FastSlamParams):
+    """``(grid, pose) -> (matched pose, log-likelihood there)`` of the configured scorer."""
+    spec = params.spec
+    dtype = angles.dtype
+    if params.scorer == "kernel":
+        kw = dict(
+            kernel_size=params.kernel_size,
+            sigma=params.match_sigma,
+            likelihood_sigma=params.likelihood_sigma,
+            null_likelihood=params.null_likelihood,
+            occupied_threshold=params.occupied_threshold,
+        )
+
+        def propose(g, x):
+            score = lambda y: kernel_score(g, spec, y, z_match, angles, **kw)[0]
+            if params.num_iterations > 0:
+                x, _ = _hill_climb(score, x, params.match_step, params.num_iterations)
+                x = x.at[2].set(geometry.wrap_angle(x[2]))
+            return x, kernel_score(g, spec, x, z_match, angles, **kw)[1]
+
+    else:
+        lf = eqx.tree_at(
+            lambda p: p.max_distance, params.likelihood, jnp.asarray(params.max_distance, dtype)
+        )
+
+        def propose(g, x):
+            D, local = local_distance_map(g, x, params)
+            return match_scan(
+                D,
+                local,
+                x,
+                z_match,
+                angles,
+                lf,
+                step=params.match_step,
+                num_iterations=params.num_iterations,
+            )
+
+    return propose
 
 
 @eqx.filter_jit
@@ -406,9 +577,9 @@ def _run(particles, odometry, scans, key, params):
     def body(p, xs):
         u, z, k = xs
         p, info = step(p, u, z, key=k, params=params)
-        return p, (info.n_eff, info.resampled, jnp.max(info.hits_outside))
+        return p, (info.n_eff, info.resampled, jnp.max(info.hits_outside), info.updated)
 
-    final, (n_eff, resampled, outside) = jax.lax.scan(body, particles, (odometry, scans, keys))
+    final, (n_eff, resampled, outside, upd) = jax.lax.scan(body, particles, (odometry, scans, keys))
     m, traj, i = best_particle(final)
     return FastSlamResult(
         particles=final,
@@ -419,6 +590,7 @@ def _run(particles, odometry, scans, key, params):
         resampled=resampled,
         hits_outside=outside,
         fits=jnp.all(outside == 0),
+        updated=upd,
     )
 
 

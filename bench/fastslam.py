@@ -1,0 +1,226 @@
+"""Grid FastSLAM on Intel raw (``intel-mrpt-raw.log.gz``): time per scan vs particles, memory,
+and the seed study (relation error to GMapping's poses, success rate vs particles and proposal).
+
+Configuration: the ``jaxslam fastslam`` command's (``cli._fastslam.fastslam_params``: GMapping's
+kernel score, 0.5 m / 0.25 rad map updates with matching in between, motion-proportional noise,
+weights ``l / (3 N)``), 180 beams, float32 maps. Two proposals side by side in one process:
+``scanmatch`` (25 hill-climbing iterations) and ``odometry`` (0 iterations: sample the motion
+model, weight by the same likelihood).
+
+Memory: the particles' maps are one dense ``(N, H, W)`` float32 array (``N * H * W * 4`` bytes,
+twice that during a resampling gather); see ``jaxslam/fastslam/_particles.py`` for why.
+
+Parts (each writes ``bench/results/fastslam*.json``):
+
+- ``--speed`` (default): ``--speed-scans`` scans from scan 100 on a 40 m x 40 m grid around
+  their start, for each ``--particles`` count and both proposals: first call (compile + run) and the
+  steady-state seconds per scan of a second call (``_common.time_jax``). Known-pose mapping speed
+  vs a NumPy baseline is ``bench/grid_mapping.py``.
+- ``--study``: ``--seeds`` seeds x ``--study-particles`` x both proposals over the first
+  ``--study-scans`` scans (default: the whole log); success = relation error (consecutive
+  GMapping-matched scans, mean) <= 0.10 m and <= 2 deg.
+
+Run: ``JAXSLAM_DATA=... python -m bench.fastslam [--speed] [--study] ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import time
+
+import numpy as np
+
+CHUNK = 100
+
+
+def load(scans: int | None, start: int = 0):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxslam import geometry, io
+
+    d = pathlib.Path(os.environ.get("JAXSLAM_DATA", "/work/shared/datasets")) / "laser"
+    fr = io.read_carmen(d / "intel-mrpt-raw.log.gz").front
+    gm = io.read_gfs_matches(d / "intel-mrpt-raw_gfs_matches.txt")
+    total = fr.ranges.shape[0] - start
+    S = total if scans is None else min(scans, total)
+    odom = jnp.asarray(np.asarray(fr.odom_pose[start : start + S]), jnp.float32)
+    prev = jnp.concatenate([odom[:1], odom[:-1]], axis=0)
+    inc = jax.vmap(geometry.between)(prev, odom)
+    ranges = jnp.asarray(np.asarray(fr.ranges[start : start + S]), jnp.float32)
+    return fr, gm, S, odom, inc, ranges
+
+
+def make_params(fr, spec, n: int, proposal: str):
+    from jaxslam.cli._fastslam import fastslam_params
+
+    return fastslam_params(fr, spec, n, iterations=25 if proposal == "scanmatch" else 0)
+
+
+def spec_40m(resolution: float, centre) -> object:
+    """A 40 m x 40 m grid centred on ``centre`` (the issue's memory example; Intel is ~30 m)."""
+    from jaxslam import grid
+
+    cells = int(round(40.0 / resolution))
+    origin = np.floor((np.asarray(centre) - 20.0) / resolution) * resolution
+    return grid.GridSpec(origin=origin, resolution=resolution, shape=(cells,) * 2)
+
+
+def relation_error(traj, gm, S: int):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxslam import geometry, metrics
+
+    sel = gm.raw_index < S
+    ri, ref = gm.raw_index[sel], jnp.asarray(np.asarray(gm.pose[sel]))
+    rel = jax.vmap(geometry.between)(ref[:-1], ref[1:])
+    e = metrics.relation_error(jnp.asarray(traj), jnp.asarray(ri[:-1]), jnp.asarray(ri[1:]), rel)
+    return float(e.translation_mean), float(np.degrees(float(e.rotation_mean))), int(sel.sum())
+
+
+def run_log(fr, spec, n, proposal, odom, inc, ranges, seed):
+    """The whole (prefix of the) log in chunks, as the CLI does; returns trajectory and stats."""
+    import jax
+    import jax.random as jr
+
+    from jaxslam import fastslam
+
+    params = make_params(fr, spec, n, proposal)
+    S = ranges.shape[0]
+    p = fastslam.init_particles(n, odom[0], spec, S)
+    key = jr.key(seed)
+    t0 = time.perf_counter()
+    resamples = updates = 0
+    fits = True
+    for c0 in range(0, S, CHUNK):
+        key, sub = jr.split(key)
+        c1 = min(c0 + CHUNK, S)
+        res = fastslam.run(p, inc[c0:c1], ranges[c0:c1], key=sub, params=params, check_extent=False)
+        p = res.particles
+        resamples += int(np.sum(np.asarray(res.resampled)))
+        updates += int(np.sum(np.asarray(res.updated)))
+        fits = fits and bool(res.fits)
+    jax.block_until_ready(p)
+    seconds = time.perf_counter() - t0
+    m, traj, _ = fastslam.best_particle(p)
+    return (
+        np.asarray(traj),
+        np.asarray(m),
+        dict(seconds=seconds, resamples=resamples, updates=updates, fits=fits),
+    )
+
+
+def speed(args) -> dict:
+    import jax.random as jr
+
+    from bench._common import time_jax, write_result
+    from jaxslam import fastslam
+
+    # Scans 100.. (the robot stands still for the first ~25); the grid is centred on scan 100.
+    fr, _, S, odom, inc, ranges = load(args.speed_scans, start=100)
+    spec = spec_40m(args.resolution, centre=np.asarray(odom[0, :2]))
+    rows = []
+    for n in [int(v) for v in args.particles.split(",")]:
+        for proposal in ("scanmatch", "odometry"):
+            params = make_params(fr, spec, n, proposal)
+            p0 = fastslam.init_particles(n, odom[0], spec, S)
+            f = lambda: fastslam.run(
+                p0, inc, ranges, key=jr.key(0), params=params, check_extent=False
+            )
+            t = time_jax(lambda: f().trajectory, repeats=1)
+            upd = int(np.sum(np.asarray(f().updated)))
+            row = dict(
+                particles=n,
+                proposal=proposal,
+                scans=S,
+                updates=upd,
+                first_call_s=t["first_call_s"],
+                steady_s=t["steady_s"],
+                ms_per_scan=1000 * t["steady_s"] / S,
+                ms_per_update=1000 * t["steady_s"] / max(upd, 1),
+                map_megabytes=n * spec.shape[0] * spec.shape[1] * 4 / 1e6,
+                grid_shape=list(spec.shape),
+            )
+            print(row, flush=True)
+            rows.append(row)
+            out = dict(
+                resolution=args.resolution,
+                beams=int(ranges.shape[1]),
+                load_average=list(os.getloadavg()),
+                rows=rows,
+            )
+            write_result("fastslam" + args.tag, out)  # after every row: partial runs count
+    return out
+
+
+def study(args) -> dict:
+    from bench._common import write_result
+    from jaxslam import grid
+
+    fr, gm, S, odom, inc, ranges = load(args.study_scans)
+    lo = np.asarray(odom[:, :2]).min(0) - 17.0
+    hi = np.asarray(odom[:, :2]).max(0) + 17.0
+    spec = grid.spec_from_poses(
+        np.array([[lo[0], lo[1], 0.0], [hi[0], hi[1], 0.0]]),
+        resolution=args.resolution,
+        max_range=0.0,
+    )
+    rows = []
+    for n in [int(v) for v in args.study_particles.split(",")]:
+        for proposal in args.proposals.split(","):
+            for seed in range(args.seeds):
+                traj, m, st = run_log(fr, spec, n, proposal, odom, inc, ranges, seed)
+                et, er, k = relation_error(traj, gm, S)
+                row = dict(particles=n, proposal=proposal, seed=seed, scans=S,
+                           translation_mean_m=et, rotation_mean_deg=er, matched_scans=k,
+                           success=bool(et <= 0.10 and er <= 2.0), **st)  # fmt: skip
+                print(row, flush=True)
+                rows.append(row)
+                write_result("fastslam_study" + args.tag, _summary(args, spec, rows))
+                if args.png:
+                    grid.write_png(f"{args.png}_{proposal}_{n}_{seed}.png", m)
+    return _summary(args, spec, rows)
+
+
+def _summary(args, spec, rows) -> dict:
+    summary = {}
+    for r in rows:
+        key = f"{r['proposal']}_{r['particles']}"
+        summary.setdefault(key, []).append(r["success"])
+    return dict(
+        resolution=args.resolution,
+        grid_shape=list(spec.shape),
+        rows=rows,
+        success_rate={k: float(np.mean(v)) for k, v in summary.items()},
+        runs={k: len(v) for k, v in summary.items()},
+        load_average=list(os.getloadavg()),
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--speed", action="store_true")
+    ap.add_argument("--study", action="store_true")
+    ap.add_argument("--resolution", type=float, default=0.05)
+    ap.add_argument("--particles", default="10,30,100,300")
+    ap.add_argument("--speed-scans", type=int, default=60)
+    ap.add_argument("--study-particles", default="10,30")
+    ap.add_argument("--study-scans", type=int, default=None)
+    ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--proposals", default="scanmatch,odometry")
+    ap.add_argument("--png", default=None, help="write each study map to PREFIX_*.png")
+    ap.add_argument("--tag", default="", help="suffix of the result file name")
+    args = ap.parse_args()
+    if not (args.speed or args.study):
+        args.speed = True
+    if args.speed:
+        speed(args)
+    if args.study:
+        study(args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,59 @@
+"""CLI tests of ``jaxslam fastslam`` options (GMapping-style updates, extent, float32)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxslam import grid, io
+from jaxslam.cli import main
+
+
+def last_json(out: str) -> dict:
+    lines = [l for l in out.splitlines() if l.strip()]
+    return json.loads(lines[-1])
+
+
+@pytest.mark.slow  # ~40 s on the loaded 2-core CI machine (compile); tests/test_cli.py runs one
+def test_fastslam_gmapping_options_on_intel_prefix(datasets, tmp_path, capsys):
+    log = datasets / "laser" / "intel-mrpt-raw.log.gz"
+    out = tmp_path / "f"
+    rc = main(["fastslam", str(log), "--out", str(out), "--particles", "3", "--resolution", "0.2",
+               "--max-range", "8", "--match-range", "8", "--scans", "50", "--float32",
+               "--extent=-12,20,-12,20", "--update-distance", "0.5", "--update-angle", "0.25",
+               "--iterations", "8", "--json"])  # fmt: skip
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = last_json(cap.out)
+    for key in ("scans", "particles", "seconds", "seconds_per_scan", "compile_seconds",
+                "resamples", "peak_memory_mb", "updates", "grid_shape"):  # fmt: skip
+        assert key in res
+    assert res["scans"] == 50 and res["particles"] == 3
+    # The robot stands still for ~25 scans, then drives and turns (~1.7 m and 6.6 rad by scan
+    # 60): updates only every few scans, and more than the first one.
+    assert 3 <= res["updates"] < 40
+    assert res["grid_shape"] == [160, 160]
+    np.testing.assert_allclose(res["map_megabytes"], 3 * 160 * 160 * 4 / 1e6)
+    traj = io.read_tum(out / "trajectory.tum")
+    assert traj.pose.shape == (50, 3) and np.all(np.isfinite(traj.pose))
+    m = grid.read_map_server(out / "map.yaml")
+    np.testing.assert_allclose(m.origin[:2], [-12.0, -12.0], atol=1e-9)
+    occ = np.asarray(m.occupancy)
+    assert occ.shape == (160, 160)
+    assert (occ == 100).sum() > 30 and (occ == 0).sum() > 300
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--motion-noise", "0.1,0.2"], "--motion-noise"),
+        (["--motion-noise", "0.1,0.2,-1,0.2"], "--motion-noise"),
+        (["--extent=3,1,0,1"], "--extent"),
+        (["--update-distance", "-1"], "--update-distance"),
+        (["--ogain", "0"], "--ogain"),
+    ],
+)
+def test_fastslam_bad_options_are_usage_errors(flags, message, tmp_path, capsys):
+    rc = main(["fastslam", str(tmp_path / "missing.log"), "--out", str(tmp_path / "o"), *flags])
+    assert rc == 2
+    assert message in capsys.readouterr().err
