@@ -7,6 +7,13 @@ sampling, scatter-add) and :func:`build_map` (a ``lax.scan`` over a log). Weight
 :func:`write_png`, :func:`write_map_server` / :func:`read_map_server` (ROS PGM + YAML).
 """
 
+from ._beam import (
+    BeamModelParams as BeamModelParams,
+    beam_component_log_densities as beam_component_log_densities,
+    beam_log_prob as beam_log_prob,
+    beam_model_log_prob as beam_model_log_prob,
+    expected_ranges as expected_ranges,
+)
 from ._export import (
     MapServerMap as MapServerMap,
     read_map_server as read_map_server,
@@ -38,14 +45,19 @@ from ._spec import (
 )
 
 __all__ = [
+    "BeamModelParams",
     "GridSpec",
     "LikelihoodFieldParams",
     "MapServerMap",
     "MappingParams",
+    "beam_component_log_densities",
+    "beam_log_prob",
+    "beam_model_log_prob",
     "build_map",
     "cell_to_world",
     "check_extent",
     "distance_transform",
+    "expected_ranges",
     "fits_extent",
     "in_bounds",
     "integrate_scan",
