@@ -7,5 +7,35 @@ from ._fit import (
     localization_nll as localization_nll,
     minimise as minimise,
 )
+from ._particle import (
+    ParticleLikelihood as ParticleLikelihood,
+    particle_log_likelihood as particle_log_likelihood,
+    particle_nll as particle_nll,
+)
+from ._posegraph import (
+    PoseGraphNoise as PoseGraphNoise,
+    SimulatedGraph as SimulatedGraph,
+    apply_noise as apply_noise,
+    simulate_ring_graph as simulate_ring_graph,
+    solve_with_noise as solve_with_noise,
+    solved_pose_loss as solved_pose_loss,
+    true_pose_nll as true_pose_nll,
+)
 
-__all__ = ["FitResult", "LocalizationNoise", "gradient_descent", "localization_nll", "minimise"]
+__all__ = [
+    "FitResult",
+    "LocalizationNoise",
+    "gradient_descent",
+    "localization_nll",
+    "minimise",
+    "ParticleLikelihood",
+    "particle_log_likelihood",
+    "particle_nll",
+    "PoseGraphNoise",
+    "SimulatedGraph",
+    "apply_noise",
+    "simulate_ring_graph",
+    "solve_with_noise",
+    "solved_pose_loss",
+    "true_pose_nll",
+]
