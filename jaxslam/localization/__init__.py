@@ -1,6 +1,7 @@
-"""Grid localization in a known map: the histogram (discrete Bayes) filter in 1D and 2D.
+"""Localization in a known grid map: Monte Carlo localization (particles, likelihood field or
+beam model, augmented MCL) and the histogram (discrete Bayes) filter in 1D and 2D.
 
-Particle-filter localization lives with FastSLAM and EKF localization in :mod:`jaxslam.filters`.
+EKF localization on a landmark map lives in :mod:`jaxslam.filters`.
 """
 
 from ._histogram import (
