@@ -19,35 +19,7 @@ def last_json(out: str) -> dict:
     return json.loads(lines[-1])
 
 
-def test_demo_writes_figures_and_json(tmp_path, capsys):
-    rc = main(["demo", "--out", str(tmp_path / "d"), "--steps", "40", "--seed", "3", "--json"])
-    cap = capsys.readouterr()
-    assert rc == 0, cap.err
-    res = last_json(cap.out)
-    assert res["steps"] == 40 and res["seed"] == 3
-    for name in res["figures"]:
-        p = tmp_path / "d" / name
-        assert p.is_file() and p.stat().st_size > 10_000, name
-        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "demo:" in cap.err  # progress/log lines on stderr, not stdout
-    assert {"seconds", "compile_seconds"} <= set(res)
-    assert len(res["figures"]) == 3
-    # the EKF on the known map must beat dead reckoning, and smoothing must not hurt
-    assert res["ate_ekf_localization_m"] < res["ate_dead_reckoning_m"]
-    assert res["ate_rts_smoothed_m"] <= res["ate_ekf_localization_m"] * 1.05
-
-    # independent recomputation of the dead-reckoning end error with numpy chaining
-    import dataclasses
-
-    cfg = dataclasses.replace(sim.default_landmark_config(), num_steps=40)
-    run = sim.simulate(cfg, key=jr.key(3))
-    x = np.asarray(run.poses[0])
-    for u in np.asarray(run.odometry):
-        c, s = np.cos(x[2]), np.sin(x[2])
-        x = np.array([x[0] + c * u[0] - s * u[1], x[1] + s * u[0] + c * u[1], x[2] + u[2]])
-    err = np.linalg.norm(x[:2] - np.asarray(run.poses[-1, :2]))
-    assert res["final_position_error_m"] == pytest.approx(err, rel=1e-9)
-    assert res["final_sigma_xy_m"] > 0
+# the demo's figures and numbers: tests/test_cli_demo.py
 
 
 def test_simulate_writes_a_file_gtsam_reads(tmp_path, capsys):

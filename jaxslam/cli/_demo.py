@@ -1,15 +1,31 @@
-"""``jaxslam demo``: the built-in default scenario, end to end, as figures.
+"""``jaxslam demo``: the built-in default scenario, end to end, one figure per estimator.
 
-For now: a simulated robot drives a loop among landmarks; dead reckoning integrates its noisy
-odometry with :func:`jaxslam.filters.dead_reckon` (covariance growing every step); the figures
-show the trajectory against the truth with covariance ellipses, the landmarks as seen from the
-dead-reckoned poses, and the growth of the uncertainty against the actual error. Later estimator
-work adds one figure per estimator.
+A simulated robot drives a loop among landmarks (``sim.default_landmark_config``, PRNG key
+``jr.key(seed)``); on that one run:
+
+- dead reckoning integrates its noisy odometry with :func:`jaxslam.filters.dead_reckon`
+  (``dead_reckoning.png``, ``uncertainty.png``);
+- EKF localization on the known map and the RTS smoother (``ekf_localization.png``);
+- EKF-SLAM with known ids, :func:`jaxslam.filters.run_ekf_slam` (``ekf_slam.png``: the map with
+  3σ ellipses, the path, the true landmarks);
+- pose-graph LM, :func:`jaxslam.graph.solve_sparse`, on a graph of the run's odometry edges plus
+  loop closures between poses less than 1 m apart and at least 20 steps apart (every 5th such
+  pair), each the true relative pose plus ``N(0, odometry_cov)`` noise drawn with
+  ``jr.fold_in(jr.key(seed), 1)``; the initial guess is the dead-reckoned chain
+  (``pose_graph.png``: before and after);
+- grid FastSLAM, :func:`jaxslam.fastslam.run`, on a laser run in the simulated room
+  (``sim.simulate_laser_run(default_laser_config())`` with ``num_steps`` = ``--steps`` or 200,
+  key ``jr.fold_in(jr.key(seed), 2)``; 8 particles, a 10 cm grid, scan-matched proposal, filter
+  key ``jr.fold_in(jr.key(seed), 3)``) (``fastslam.png``: the best particle's map and path).
+
+``compile_seconds`` is XLA's compile time (the jitted landmark pipeline, explicitly; the later
+stages through ``jax.monitoring``), ``seconds`` the rest of the estimators' time.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from typing import Any
 
@@ -30,6 +46,7 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     from .. import filters, metrics, models, plot, sim
 
     config = scenario_config(args)
+    num_landmarks = int(config.landmarks.shape[0])
 
     @jax.jit
     def pipeline(key):
@@ -43,18 +60,23 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
             run.z, run.ids, run.valid, run.landmarks, run.R,
         )  # fmt: skip
         smoothed = filters.smooth_localization(models.odometry_motion, loc, run.odometry, Q)
-        return run, dr, loc.filtered, smoothed
+        # EKF-SLAM with known ids on the same run (one slot per landmark of the scenario)
+        slam = filters.run_ekf_slam(
+            models.odometry_motion, b0, run.odometry, run.odometry_cov,
+            run.z, run.ids, run.valid, run.R, max_landmarks=num_landmarks,
+        )  # fmt: skip
+        return run, dr, loc.filtered, smoothed, slam
 
     ctx.log(
         f"demo: simulating {config.num_steps} steps (seed {args.seed}); dead reckoning, "
-        "EKF localization, RTS smoothing"
+        "EKF localization, RTS smoothing, EKF-SLAM"
     )
     key = jr.key(args.seed)
     t0 = time.perf_counter()
     compiled = pipeline.lower(key).compile()
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    run, dr, ekf, rts = jax.block_until_ready(compiled(key))
+    run, dr, ekf, rts, slam = jax.block_until_ready(compiled(key))
     seconds = time.perf_counter() - t0
 
     poses, est, cov = np.asarray(run.poses), np.asarray(dr.mean), np.asarray(dr.cov)
@@ -149,6 +171,28 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     f3 = plot.save(fig, ctx.path("ekf_localization.png"))
     ctx.log(f"demo: wrote {f1}, {f2} and {f3}")
 
+    # the later stages: XLA compile time through jax.monitoring, the rest is estimator time
+    compile_later = [0.0]
+
+    def listener(event, duration, **kwargs):
+        if "backend_compile" in event:
+            compile_later[0] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        t_later = time.perf_counter()
+        f4, slam_out = _ekf_slam_figure(ctx, run, slam, est, poses, lm, step)
+        ctx.log("demo: pose-graph LM on odometry + loop closures")
+        f5, pg_out = _pose_graph_figure(ctx, run, est, poses, jr.fold_in(key, 1))
+        ctx.log("demo: grid FastSLAM in the simulated room")
+        f6, fs_out = _fastslam_figure(ctx, args, jr.fold_in(key, 2), jr.fold_in(key, 3))
+        later = time.perf_counter() - t_later
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    compile_s += min(compile_later[0], later)
+    seconds += later - min(compile_later[0], later)
+    ctx.log(f"demo: wrote {f4}, {f5} and {f6}")
+
     inside = float(np.mean((nees >= float(band.lower)) & (nees <= float(band.upper))))
     return {
         "steps": int(config.num_steps),
@@ -159,9 +203,191 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "nees_fraction_inside_95": inside,
         "ate_ekf_localization_m": ate_ekf,
         "ate_rts_smoothed_m": ate_rts,
-        "figures": [f1.name, f2.name, f3.name],
+        **slam_out,
+        **pg_out,
+        **fs_out,
+        "figures": [f1.name, f2.name, f3.name, f4.name, f5.name, f6.name],
         "seconds": seconds,
         "compile_seconds": compile_s,
+    }
+
+
+def _ekf_slam_figure(ctx, run, slam, est, poses, lm, step):
+    """``ekf_slam.png``: EKF-SLAM's map (3σ ellipses) and path against the truth."""
+    import jax.numpy as jnp
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .. import metrics, plot
+
+    m_slam = np.asarray(slam.pose.mean)
+    seen = np.asarray(slam.final.seen)
+    lm_est, P = np.asarray(slam.final.landmarks), np.asarray(slam.final.cov)
+    ate_slam = float(
+        metrics.ate(jnp.asarray(m_slam), jnp.asarray(poses), align=False).translation_rmse
+    )
+    idx = np.nonzero(seen)[0]  # known ids: slot k is landmark k
+    lm_rmse = (
+        float(
+            metrics.landmark_rmse(jnp.asarray(lm_est[idx]), jnp.asarray(lm[idx]), align=False).rmse
+        )
+        if idx.size
+        else None  # a very short run may see no landmark (JSON null, never NaN)
+    )
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.scatter(lm[:, 0], lm[:, 1], s=60, facecolors="none", edgecolors="k", label="true landmarks")
+    ax.plot(poses[:, 0], poses[:, 1], "-", color="0.35", lw=1.5, label="truth")
+    ax.plot(est[:, 0], est[:, 1], ":", color="C1", lw=1, label="dead reckoning")
+    ax.plot(m_slam[:, 0], m_slam[:, 1], "-", color="C0", lw=1, label=f"EKF-SLAM ({ate_slam:.3f} m)")
+    ax.scatter(lm_est[idx, 0], lm_est[idx, 1], marker="+", s=50, color="C3",
+               label=f"landmarks ({lm_rmse or 0.0:.3f} m RMSE)")  # fmt: skip
+    for k in idx:
+        s = 3 + 2 * int(k)
+        plot.covariance_ellipse(lm_est[k], P[s : s + 2, s : s + 2], n_sigma=3.0, ax=ax,
+                                edgecolor="C3", alpha=0.7)  # fmt: skip
+    Pp = np.asarray(slam.pose.cov)
+    for k in range(step, len(m_slam), step):
+        plot.covariance_ellipse(m_slam[k, :2], Pp[k, :2, :2], n_sigma=3.0, ax=ax,
+                                edgecolor="C0", alpha=0.5)  # fmt: skip
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(f"EKF-SLAM (known ids): {idx.size} landmarks, 3σ ellipses;\n"
+                 "RMSE (unaligned) in the legend")  # fmt: skip
+    ax.legend(loc="upper left", fontsize=8)
+    path = plot.save(fig, ctx.path("ekf_slam.png"))
+    nis = np.asarray(slam.nis)
+    nup = np.asarray(slam.num_updates)
+    return path, {
+        "ate_ekf_slam_m": ate_slam,
+        "landmark_rmse_ekf_slam_m": lm_rmse,
+        "ekf_slam_landmarks": int(idx.size),
+        "ekf_slam_nis_mean": float(nis.sum()) / max(int(nup.sum()), 1),
+    }
+
+
+def _loop_closures(poses, odometry_cov, key):
+    """Pairs ``(i, j)`` of poses < 1 m apart and >= 20 steps apart (every 5th pair) and their
+    measurements: the true ``between(x_i, x_j)`` plus ``N(0, odometry_cov)`` noise."""
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+    import numpy as np
+
+    from .. import geometry
+
+    n = poses.shape[0]
+    dist = np.linalg.norm(poses[:, None, :2] - poses[None, :, :2], axis=-1)
+    far = np.arange(n)[None, :] >= np.arange(n)[:, None] + 20
+    i, j = np.nonzero((dist < 1.0) & far)
+    i, j = i[::5], j[::5]
+    z = np.asarray(jax.vmap(geometry.between)(jnp.asarray(poses[i]), jnp.asarray(poses[j])))
+    L = np.linalg.cholesky(np.asarray(odometry_cov))
+    z = z + np.asarray(jr.normal(key, z.shape, dtype=jnp.asarray(poses).dtype)) @ L.T
+    return i, j, z
+
+
+def _pose_graph_figure(ctx, run, est, poses, key):
+    """``pose_graph.png``: LM on the run's odometry edges + simulated loop closures."""
+    import jax.numpy as jnp
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .. import graph, metrics, plot
+
+    Q = np.asarray(run.odometry_cov)
+    T = poses.shape[0] - 1
+    li, lj, lz = _loop_closures(poses, Q, key)
+    i = np.concatenate([np.arange(T), li]).astype(np.int64)
+    j = np.concatenate([np.arange(1, T + 1), lj]).astype(np.int64)
+    z = np.concatenate([np.asarray(run.odometry), lz])
+    sqrt_info = np.broadcast_to(np.linalg.cholesky(np.linalg.inv(Q)).T, (i.size, 3, 3))
+    dtype = jnp.asarray(run.odometry).dtype
+    G = graph.PoseGraph(
+        i=jnp.asarray(i, dtype=int), j=jnp.asarray(j, dtype=int), z=jnp.asarray(z, dtype=dtype),
+        sqrt_info=jnp.asarray(sqrt_info, dtype=dtype), mask=jnp.ones(i.size, bool),
+        pose_mask=jnp.ones(T + 1, bool),
+    )  # fmt: skip
+    p0 = jnp.asarray(est, dtype=dtype)  # the dead-reckoned chain of the same odometry
+    sol = graph.solve_sparse(G, p0, solver="lm")
+    after = np.asarray(sol.poses)
+    ate0 = float(metrics.ate(p0, jnp.asarray(poses), align=False).translation_rmse)
+    ate1 = float(metrics.ate(jnp.asarray(after), jnp.asarray(poses), align=False).translation_rmse)
+    F0, F1 = float(sol.initial_error), float(sol.final_error)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 6))
+    for ax, p, title in (
+        (axes[0], est, f"before: dead reckoning, F {F0:.4g}, ATE {ate0:.3f} m"),
+        (axes[1], after, f"after LM ({int(sol.num_accepted_steps)} it.): F {F1:.4g}, "
+                         f"ATE {ate1:.3f} m"),
+    ):  # fmt: skip
+        ax.plot(poses[:, 0], poses[:, 1], "-", color="C2", lw=3, alpha=0.4, label="truth")
+        plot.pose_graph(p, i, j, ax=ax, show_vertices=False)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x [m]")
+    axes[0].set_ylabel("y [m]")
+    fig.suptitle(f"pose graph: {T} odometry edges + {li.size} loop closures (simulated)")
+    path = plot.save(fig, ctx.path("pose_graph.png"))
+    return path, {
+        "pose_graph_loop_closures": int(li.size),
+        "pose_graph_initial_error": F0,
+        "pose_graph_final_error": F1,
+        "pose_graph_iterations": int(sol.num_accepted_steps),
+        "pose_graph_converged": bool(sol.converged),
+        "ate_pose_graph_initial_m": ate0,
+        "ate_pose_graph_m": ate1,
+    }
+
+
+FASTSLAM_PARTICLES = 8
+
+
+def _fastslam_figure(ctx, args, sim_key, filter_key):
+    """``fastslam.png``: grid FastSLAM on a simulated laser run in the room."""
+    import jax
+    import jax.numpy as jnp
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from .. import fastslam, geometry, grid, metrics, plot, sim
+
+    cfg = sim.default_laser_config()
+    if args.steps is not None:
+        cfg = dataclasses.replace(cfg, num_steps=args.steps)
+    run = sim.simulate_laser_run(cfg, key=sim_key)
+    spec = grid.GridSpec(origin=np.array([-0.5, -0.5]), resolution=0.1, shape=(90, 110))
+    params = fastslam.FastSlamParams(
+        spec=spec,
+        angles=run.beam_angles,
+        odometry_cov=run.odometry_cov,
+        mapping=grid.MappingParams(max_range=run.max_range, usable_range=8.0),
+        likelihood=grid.LikelihoodFieldParams(sigma_hit=0.05, max_range=run.max_range),
+    )
+    p0 = fastslam.init_particles(FASTSLAM_PARTICLES, run.poses[0], spec, cfg.num_steps)
+    res = fastslam.run(p0, run.odometry, run.scans, key=filter_key, params=params)
+    traj = np.asarray(res.trajectory)  # pose at scan t = poses[t + 1]
+    truth = np.asarray(run.poses[1:])
+    _, odo = jax.lax.scan(lambda x, u: (geometry.compose(x, u),) * 2, run.poses[0], run.odometry)
+    odo = np.asarray(odo)
+    ate = float(metrics.ate(jnp.asarray(traj), jnp.asarray(truth), align=False).translation_rmse)
+    ate_odo = float(metrics.ate(jnp.asarray(odo), jnp.asarray(truth), align=False).translation_rmse)
+    fig, ax = plt.subplots(figsize=(8, 6.5))
+    plot.occupancy_grid(np.asarray(res.map), origin=np.asarray(spec.origin),
+                        resolution=float(spec.resolution), ax=ax)  # fmt: skip
+    for w in np.asarray(cfg.walls):
+        ax.plot(w[:, 0], w[:, 1], "-", color="C2", lw=0.6, alpha=0.8)
+    ax.plot(truth[:, 0], truth[:, 1], "-", color="0.3", lw=1.5, label="truth")
+    ax.plot(odo[:, 0], odo[:, 1], ":", color="C1", lw=1.2, label=f"odometry ({ate_odo:.3f} m)")
+    ax.plot(traj[:, 0], traj[:, 1], "-", color="C0", lw=1, label=f"FastSLAM ({ate:.3f} m)")
+    ax.set_title(f"grid FastSLAM, {FASTSLAM_PARTICLES} particles, {cfg.num_steps} scans: best "
+                 "particle's map\n(true walls in green; ATE unaligned in the legend)")  # fmt: skip
+    ax.legend(loc="upper right", fontsize=8)
+    path = plot.save(fig, ctx.path("fastslam.png"))
+    return path, {
+        "fastslam_particles": FASTSLAM_PARTICLES,
+        "fastslam_scans": int(cfg.num_steps),
+        "ate_fastslam_m": ate,
+        "ate_fastslam_odometry_m": ate_odo,
+        "fastslam_map_fits": bool(res.fits),
     }
 
 

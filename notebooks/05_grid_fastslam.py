@@ -1,0 +1,179 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # Grid FastSLAM on the raw Intel log: map, trajectory against GMapping, proposal matters
+#
+# `fastslam.run` is a Rao-Blackwellised particle filter with one log-odds occupancy grid per
+# particle: sample the odometry increment, optionally refine it by scan matching against the
+# particle's own map (GMapping's proposal: hill climbing on a likelihood field of a local
+# distance map), weight by the likelihood field, integrate the scan, resample when
+# `N_eff < N/2`. This notebook runs it on a prefix of the Intel Research Lab log with **raw**
+# odometry (`intel-mrpt-raw.log.gz`), shows the best particle's map, and scores its trajectory
+# with the relation error of Kümmerle et al. (2009) against GMapping's poses at the scans that
+# also appear in GMapping's corrected log (`intel-mrpt-raw_gfs_matches.txt`; GMapping is a
+# reference, not ground truth). Then the same filter with the plain odometry proposal
+# (`num_iterations = 0`), which with few particles cannot keep the map consistent.
+#
+# Real data come from `JAXSLAM_DATA`; without it a simulated laser run in the built-in room is
+# used (scored against its true poses) and the notebook says so. `JAXSLAM_SMOKE=1` uses 80 scans,
+# 4 particles and a 10 cm grid.
+
+# %%
+import os
+import pathlib
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import itertools
+
+import jax.numpy as jnp
+import jax.random as jr
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from jaxslam import fastslam, geometry, grid, io, metrics, plot, sim
+
+SMOKE = os.environ.get("JAXSLAM_SMOKE") == "1"
+OUT = os.environ.get("JAXSLAM_NOTEBOOK_OUT", "notebook_out")
+os.makedirs(OUT, exist_ok=True)
+DATA = os.environ.get("JAXSLAM_DATA")
+LASER = pathlib.Path(DATA) / "laser" if DATA else None
+HAVE_DATA = LASER is not None and (LASER / "intel-mrpt-raw.log.gz").is_file()
+
+# %% [markdown]
+# ## Data
+# The odometry increment ending at scan `t` is `between(odom[t−1], odom[t])` of the FLASER
+# lines' odometry poses (zero for the first scan). Reference relations: for every pair of
+# matched scans `(a, b)` in the prefix, GMapping's relative pose `between(g_a, g_b)`.
+
+# %%
+if HAVE_DATA:
+    S = 80 if SMOKE else 600
+    num_particles = 4 if SMOKE else 20
+    log = io.read_carmen(LASER / "intel-mrpt-raw.log.gz")
+    gm = io.read_gfs_matches(LASER / "intel-mrpt-raw_gfs_matches.txt")
+    fr = log.front
+    odo_pose = np.asarray(fr.odom_pose[:S])
+    scans = jnp.asarray(fr.ranges[:S])
+    angles = jnp.asarray(fr.angles[0])
+    r_max = float(fr.max_range[0])
+    sel = gm.raw_index < S
+    ref_index, ref_pose = gm.raw_index[sel], gm.pose[sel]
+    source = f"Intel raw log, first {S} scans"
+    odo_cov = np.diag([0.02, 0.02, 0.01]) ** 2  # the CLI's default, not tuned on this log
+    usable = 10.0
+else:
+    print("JAXSLAM_DATA is not set: a simulated laser run in the built-in room replaces Intel")
+    S, num_particles = (80, 4) if SMOKE else (200, 20)
+    run = sim.simulate_laser_run(sim.default_laser_config(), key=jr.key(3))
+    truth = np.asarray(run.poses[1 : S + 1])
+    odo_pose = np.asarray(
+        jax.lax.scan(lambda x, u: (geometry.compose(x, u),) * 2, run.poses[0], run.odometry[:S])[1]
+    )
+    scans, angles, r_max = run.scans[:S], run.beam_angles, float(run.max_range)
+    ref_index = np.arange(0, S, 10)
+    ref_pose = truth[ref_index]
+    source = f"simulated room, {S} scans (no JAXSLAM_DATA)"
+    odo_cov = np.asarray(run.odometry_cov)
+    usable = 8.0
+prev = np.concatenate([odo_pose[:1], odo_pose[:-1]])
+inc = jax.vmap(geometry.between)(jnp.asarray(prev), jnp.asarray(odo_pose))
+pairs = np.array(list(itertools.combinations(range(len(ref_index)), 2)))
+rel_i, rel_j = ref_index[pairs[:, 0]], ref_index[pairs[:, 1]]
+rel = jax.vmap(geometry.between)(
+    jnp.asarray(ref_pose[pairs[:, 0]]), jnp.asarray(ref_pose[pairs[:, 1]])
+)
+print(f"{source}: {len(ref_index)} reference poses, {len(pairs)} relations")
+assert len(pairs) >= 3
+
+# %% [markdown]
+# ## Grid FastSLAM with the scan-matched proposal, and with the odometry proposal
+# Same particles, seed and weighting; only `num_iterations` (static: each variant is one
+# compilation) differs. `likelihood_scale = 0.1` tempers the independent-beam likelihood (as
+# GMapping's `lskip`/`ogain` do).
+
+# %%
+spec = grid.spec_from_poses(
+    odo_pose, resolution=0.1, max_range=usable, margin=3.0 if SMOKE else 5.0
+)
+
+
+def params(iterations):
+    return fastslam.FastSlamParams(
+        spec=spec,
+        angles=angles,
+        odometry_cov=odo_cov,
+        mapping=grid.MappingParams(max_range=r_max, usable_range=usable),
+        likelihood=grid.LikelihoodFieldParams(sigma_hit=0.1, max_range=r_max),
+        num_iterations=iterations,
+        match_range=8.0,
+        max_distance=1.0,
+        likelihood_scale=0.1,
+    )
+
+
+p0 = fastslam.init_particles(num_particles, jnp.asarray(odo_pose[0]), spec, S)
+results, scores, seconds = {}, {}, {}
+for label, iterations in (("scan-matched", 10), ("odometry", 0)):
+    t0 = time.perf_counter()
+    res = fastslam.run(p0, inc, scans, key=jr.key(0), params=params(iterations))
+    jax.block_until_ready(res)
+    seconds[label] = time.perf_counter() - t0
+    traj = res.trajectory
+    assert np.all(np.isfinite(np.asarray(traj))) and bool(res.fits)
+    results[label] = res
+    scores[label] = metrics.relation_error(traj, jnp.asarray(rel_i), jnp.asarray(rel_j), rel)
+scores["raw odometry"] = metrics.relation_error(
+    jnp.asarray(odo_pose), jnp.asarray(rel_i), jnp.asarray(rel_j), rel
+)
+for label, e in scores.items():
+    extra = f", {seconds[label]:.1f} s incl. compilation" if label in seconds else ""
+    print(f"{label:13s}: relation error {float(e.translation_mean):.3f} m, "
+          f"{np.degrees(float(e.rotation_mean)):.2f}°{extra}")  # fmt: skip
+e_sm, e_odo = scores["scan-matched"], scores["raw odometry"]
+assert float(e_sm.translation_mean) < 0.5 * float(e_odo.translation_mean)
+assert float(e_sm.translation_mean) <= float(scores["odometry"].translation_mean)
+n_res = int(np.sum(np.asarray(results["scan-matched"].resampled)))
+print(f"scan-matched run: {n_res} resampling steps in {S} scans, final N_eff "
+      f"{float(results['scan-matched'].n_eff[-1]):.1f} of {num_particles}")  # fmt: skip
+
+# %% [markdown]
+# ## Figure
+# The best particle's map for each proposal, its trajectory, and the reference poses placed in
+# the estimate's frame (an SE(2) alignment of the reference positions onto the scan-matched
+# trajectory at the matched scans, only for drawing; the relation error needs no alignment).
+
+# %%
+traj_sm = np.asarray(results["scan-matched"].trajectory)
+al = metrics.align(jnp.asarray(ref_pose[:, :2]), jnp.asarray(traj_sm[ref_index, :2]))
+ref_in_est = np.asarray(metrics.apply_to_poses(al, jnp.asarray(ref_pose)))
+origin, res_m = np.asarray(spec.origin), float(spec.resolution)
+fig, axes = plt.subplots(1, 2, figsize=(14, 7))
+for ax, label in zip(axes, ("scan-matched", "odometry")):
+    r = results[label]
+    plot.occupancy_grid(np.asarray(r.map), origin=origin, resolution=res_m, ax=ax)
+    t = np.asarray(r.trajectory)
+    ax.plot(t[:, 0], t[:, 1], "-", color="C0", lw=1, label="best particle's path")
+    ax.plot(odo_pose[:, 0], odo_pose[:, 1], ":", color="C1", lw=1, label="raw odometry")
+    ax.plot(ref_in_est[:, 0], ref_in_est[:, 1], "o", mfc="none", color="C3", ms=7,
+            label="GMapping poses (aligned)" if HAVE_DATA else "true poses (aligned)")  # fmt: skip
+    e = scores[label]
+    ax.set_title(f"{label} proposal, {num_particles} particles: relation error "
+                 f"{float(e.translation_mean):.3f} m / "
+                 f"{np.degrees(float(e.rotation_mean)):.2f}°")  # fmt: skip
+    ax.legend(fontsize=8, loc="lower left")
+fig.suptitle(f"grid FastSLAM, {source}; raw odometry: {float(e_odo.translation_mean):.3f} m / "
+             f"{np.degrees(float(e_odo.rotation_mean)):.2f}°")  # fmt: skip
+fig.tight_layout()
+print("wrote", plot.save(fig, os.path.join(OUT, "05_grid_fastslam.png")))
