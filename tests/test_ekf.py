@@ -518,8 +518,14 @@ def test_localization_runs_in_float32(short_run):
 
         a32 = [cast(a) for a in args]
         b32 = G(mean=cast(b0.mean), cov=cast(b0.cov))
-        out = filters.localize(models.odometry_motion, b32, *a32)
-        sm = filters.smooth_localization(models.odometry_motion, out, a32[0], a32[1])
+
+        # one float32 compile instead of op-by-op dispatch of every float32 primitive
+        @jax.jit
+        def run32(b, *a):
+            out = filters.localize(models.odometry_motion, b, *a)
+            return out, filters.smooth_localization(models.odometry_motion, out, a[0], a[1])
+
+        out, sm = run32(b32, *a32)
         assert out.filtered.mean.dtype == jnp.float32 and sm.mean.dtype == jnp.float32
         mean32, sm32 = np.asarray(out.filtered.mean, np.float64), np.asarray(sm.mean, np.float64)
         ll32 = np.asarray(out.log_likelihood, np.float64)

@@ -292,15 +292,37 @@ def test_relaxation_decreases_f_and_approaches_the_optimum(loop):
 
 
 # ---------------------------------------------------------------------------------------------
-# real graph (dense normal equations of 2967 unknowns: slow on CPU)
+# real data: the first 300 poses of FR079 (900 unknowns, 65 loop closures) in the dense solver.
+# The whole FR079 (2967 unknowns) reaches the published F through the sparse path
+# (test_graph_sparse_solve.py); dense normal equations are for small graphs, and the full file
+# here cost ~40 s of CPU, almost all of it dense factorisations.
 
 
 @pytest.mark.slow
-def test_gauss_newton_on_fr079_reaches_gtsam(datasets):
-    G, poses0 = graph.from_io(io.read_g2o(datasets / "posegraph" / "FR079_P_toro.g2o"))
+def test_gauss_newton_on_fr079_prefix_reaches_gtsam(datasets):
+    g = io.read_g2o(datasets / "posegraph" / "FR079_P_toro.g2o")
+    n = 300
+    assert np.array_equal(g.pose_ids, np.arange(g.num_poses))  # index = id, so a prefix is ids < n
+    keep = (g.i < n) & (g.j < n)
+    sub = io.PoseGraph2D(
+        pose_ids=g.pose_ids[:n],
+        poses=g.poses[:n],
+        i=g.i[keep],
+        j=g.j[keep],
+        z=g.z[keep],
+        info=g.info[keep],
+    )
+    assert np.sum(np.abs(sub.j - sub.i) > 1) > 50  # loop closures, not just an odometry chain
+    F_star, poses_star = _gtsam_optimum(sub, lm=False)
+    G, poses0 = graph.from_io(sub)
     sol = graph.solve(G, poses0, solver="gn", rtol=1e-6, atol=1e-6, max_steps=10)
     assert bool(sol.converged)
-    assert float(sol.final_error) <= 18.78589 * (1 + 1e-6)
+    assert float(sol.initial_error) > 10 * F_star
+    assert float(sol.final_error) <= F_star * (1 + 1e-6)
+    assert float(sol.final_error) >= F_star * (1 - 1e-6)
+    d = np.asarray(sol.poses) - poses_star
+    d[:, 2] = wrap_angle_np(d[:, 2])
+    np.testing.assert_allclose(d, 0.0, atol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------

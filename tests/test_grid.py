@@ -23,6 +23,8 @@ def _spec(rows=20, cols=30, res=0.1, origin=(0.0, 0.0)):
 # jitted once per static configuration (spec shape/resolution, usable range) and reused
 _integrate = eqx.filter_jit(grid.integrate_scan)
 _build = eqx.filter_jit(grid.build_map)
+# the default laser run, simulated by two tests: one compile instead of op-by-op dispatch each
+_laser_run = eqx.filter_jit(sim.simulate_laser_run)
 
 
 def _one_beam(spec, pose, r, angle, params):
@@ -200,6 +202,10 @@ def test_out_of_bounds_samples_are_dropped(getkey):
     params = grid.MappingParams(usable_range=4.0)
     angles = jnp.linspace(-np.pi, np.pi, 90, endpoint=False)
     poses = jnp.array([[0.3, 0.4, 0.2], [1.9, 1.8, 2.0], [-0.5, 1.0, 0.0], [2.5, -0.5, 1.0]])
+    # Off the cell corners: a sample exactly on a cell edge falls on either side depending on the
+    # last bit of (x - origin) / resolution, which differs between the two origins (and between
+    # XLA optimisation levels); that tie is not what this test is about.
+    poses = poses + jnp.array([[0.0123, 0.0371, 0.0]])
     ranges = jax.random.uniform(getkey(), (4, 90), minval=0.2, maxval=5.0)
     gb = np.asarray(_build(big, poses, ranges, angles, params))
     gs = np.asarray(_build(small, poses, ranges, angles, params))
@@ -216,7 +222,7 @@ def test_simulated_room_recovers_walls():
     1.00 / 0.93 at 10 cm; asserted >= 0.95 / >= 0.90.
     """
     cfg = sim.default_laser_config()
-    run = sim.simulate_laser_run(cfg, key=jax.random.key(3))
+    run = _laser_run(cfg, key=jax.random.key(3))
     spec = _spec(rows=100, cols=120, res=0.1, origin=(-1.0, -1.0))
     params = grid.MappingParams(usable_range=10.0, max_range=float(cfg.max_range))
     g = _build(spec, run.poses[1:], run.scans, run.beam_angles, params)
@@ -259,7 +265,7 @@ def test_vmap_over_particles_and_jit_match_loop(getkey):
 
 def test_float32_matches_float64():
     cfg = sim.default_laser_config()
-    run = sim.simulate_laser_run(cfg, key=jax.random.key(1))
+    run = _laser_run(cfg, key=jax.random.key(1))
     spec = _spec(rows=100, cols=120, res=0.1, origin=(-1.0, -1.0))
     params = grid.MappingParams(usable_range=10.0, max_range=8.0)
     P, Z = run.poses[1:], run.scans
