@@ -7,6 +7,11 @@ The block-sparse normal equations and their solves live in :mod:`jaxslam.graph.s
 
 from . import sparse as sparse
 from ._graph import PoseGraph as PoseGraph, from_io as from_io
+from ._implicit import (
+    hessian as hessian,
+    objective as objective,
+    solve_sparse_implicit as solve_sparse_implicit,
+)
 from ._init import (
     lago_initialize as lago_initialize,
     lago_orientations as lago_orientations,
@@ -53,6 +58,7 @@ __all__ = [
     "edge_residuals",
     "error",
     "from_io",
+    "hessian",
     "lago_initialize",
     "lago_orientations",
     "landmark_error",
@@ -60,6 +66,7 @@ __all__ = [
     "landmark_normal_equations",
     "landmark_pattern",
     "marginals",
+    "objective",
     "parse_robust",
     "print_progress",
     "relax",
@@ -67,6 +74,7 @@ __all__ = [
     "solve",
     "solve_landmarks",
     "solve_sparse",
+    "solve_sparse_implicit",
     "spanning_tree_initialize",
     "sparse",
 ]

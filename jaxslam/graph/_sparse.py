@@ -17,6 +17,10 @@ Solvers:
   matrix) on the host through ``jax.pure_callback``; the fill-reducing ordering and the
   scalar CSC layout are computed once per pattern and reused, and the last factorisation is
   reused by the adjoint solve of a gradient. SciPy is imported lazily (only this solver needs it).
+  With the optional ``cholespy`` package importable, the host factorisation is CHOLMOD's
+  Cholesky instead. Under ``jax.vmap`` the host gets the whole batch in one call and factorises
+  it with a block Cholesky vectorised across the batch (:class:`_BlockCholesky`: ordering, fill
+  and elimination-tree levels computed once per pattern).
 
 Both go through ``jax.lax.custom_linear_solve`` (symmetric), so derivatives are implicit: the
 tangent/adjoint of ``x = H⁻¹ b`` is another solve with the same ``H`` (``x̄ ↦ b̄ = H⁻¹ x̄``,
@@ -25,7 +29,7 @@ tangent/adjoint of ``x = H⁻¹ b`` is another solve with the same ``H`` (``x̄ 
 
 import hashlib
 import threading
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import equinox as eqx
 import jax
@@ -109,6 +113,7 @@ class BlockPattern:
         h.update(self.edge_j.tobytes())
         self._digest = h.hexdigest()
         self._host: _HostDirect | None = None
+        self._chol: _BlockCholesky | None = None
         self._lock = threading.Lock()
 
     def __hash__(self) -> int:
@@ -134,6 +139,13 @@ class BlockPattern:
             if self._host is None:
                 self._host = _HostDirect(self)
             return self._host
+
+    def block_cholesky(self) -> "_BlockCholesky":
+        """The symbolic block Cholesky of this pattern (ordering, fill, levels), built once."""
+        with self._lock:
+            if self._chol is None:
+                self._chol = _BlockCholesky(self)
+            return self._chol
 
 
 # --------------------------------------------------------------------------------------------
@@ -242,6 +254,60 @@ def normal_equations(
     off = jax.ops.segment_sum(Hup, pattern.edge_pair, num_segments=P + 1)[:P]
     g = jax.ops.segment_sum(jnp.concatenate([Jtr(Ji), Jtr(Jj)]), diag_ids, num_segments=N)
     return BlockSparseMatrix(diag=diag, off=off, pattern=pattern), g
+
+
+def assemble(
+    pattern: BlockPattern,
+    H_ii: Float[ArrayLike, "num_edges 3 3"],
+    H_ij: Float[ArrayLike, "num_edges 3 3"],
+    H_jj: Float[ArrayLike, "num_edges 3 3"],
+    mask: Bool[ArrayLike, " num_edges"] | None = None,
+) -> BlockSparseMatrix:
+    """Assemble a symmetric block-sparse matrix from per-edge 6x6 blocks (e.g. exact Hessians).
+
+    Edge ``k`` with the symmetric 6x6 matrix ``[[H_ii, H_ij], [H_ijᵀ, H_jj]]`` in the tangent
+    coordinates of ``(x_i, x_j)`` adds ``H_ii`` to block ``(i, i)``, ``H_jj`` to ``(j, j)`` and
+    ``H_ij`` to ``(i, j)`` (its transpose to ``(j, i)``); an edge with ``i == j`` adds
+    ``H_ii + H_ij + H_ijᵀ + H_jj`` to its diagonal block. This is :func:`normal_equations` for
+    blocks that are not of the form ``JᵀJ`` (``H_ii = J_iᵀJ_i``, ``H_ij = J_iᵀJ_j`` there), e.g.
+    the exact Hessian ``JᵀJ + Σ r ∇²r`` of an edge cost. ``H_ii`` and ``H_jj`` should be
+    symmetric (the result's diagonal blocks are symmetrised, ``½(D + Dᵀ)``). A masked-out edge
+    contributes nothing, even with NaN values.
+
+    Static: ``pattern``. Batch: ``jax.vmap(lambda a, b, c: assemble(pattern, a, b, c))(...)``.
+
+    Returns:
+        The :class:`BlockSparseMatrix` on ``pattern``.
+    """
+    E = pattern.num_edges
+    H_ii = _check_edges(pattern, "H_ii", H_ii, (E, 3, 3))
+    H_ij = _check_edges(pattern, "H_ij", H_ij, (E, 3, 3))
+    H_jj = _check_edges(pattern, "H_jj", H_jj, (E, 3, 3))
+    dt = jnp.result_type(H_ii, H_ij, H_jj)
+    H_ii, H_ij, H_jj = H_ii.astype(dt), H_ij.astype(dt), H_jj.astype(dt)
+    if mask is None:
+        mask = jnp.ones((E,), bool)
+    mask = jnp.asarray(mask)
+    if mask.shape != (E,):
+        raise ValueError(f"mask must have shape ({E},) for this pattern, got {mask.shape}")
+    if mask.dtype != jnp.bool_:
+        raise TypeError(f"mask must be boolean, got dtype {mask.dtype}")
+    zero = jnp.zeros((), dt)
+    m = mask[:, None, None]
+    H_ii, H_ij, H_jj = (jnp.where(m, a, zero) for a in (H_ii, H_ij, H_jj))
+    same = (pattern.edge_i == pattern.edge_j)[:, None, None]  # static
+    flip = (pattern.edge_i > pattern.edge_j)[:, None, None]  # static: the stored block is (j, i)
+    T = lambda a: jnp.swapaxes(a, -1, -2)
+    Dii = jnp.where(same, H_ii + H_ij + T(H_ij) + H_jj, H_ii)
+    Djj = jnp.where(same, zero, H_jj)
+    Hij = jnp.where(same, zero, H_ij)
+    N, P = pattern.num_poses, pattern.num_pairs
+    diag_ids = np.concatenate([pattern.edge_i, pattern.edge_j])
+    diag = jax.ops.segment_sum(jnp.concatenate([Dii, Djj]), diag_ids, num_segments=N)
+    diag = 0.5 * (diag + T(diag))
+    Hup = jnp.where(flip, T(Hij), Hij)
+    off = jax.ops.segment_sum(Hup, pattern.edge_pair, num_segments=P + 1)[:P]
+    return BlockSparseMatrix(diag=diag, off=off, pattern=pattern)
 
 
 def damp(
@@ -443,6 +509,39 @@ def solve_pcg(
     return SparseSolution(x=x, num_steps=k, residual_norm=res, converged=ok)
 
 
+def _cholespy():
+    """The optional ``cholespy`` module (CHOLMOD), or ``None``: used by the host direct solve
+    when importable, unless the environment sets ``JAXSLAM_HOST_SOLVER=superlu``."""
+    import os
+
+    if os.environ.get("JAXSLAM_HOST_SOLVER", "").lower() == "superlu":
+        return None
+    try:
+        import cholespy
+    except ImportError:
+        return None
+    return cholespy
+
+
+class _CholmodFactor:
+    """A CHOLMOD Cholesky factor (``cholespy.CholeskySolverD``) with SuperLU's ``solve(b)``."""
+
+    def __init__(self, chol, n, indptr, indices, data):
+        self._f = chol.CholeskySolverD(
+            n,
+            np.ascontiguousarray(indptr, np.int32),
+            np.ascontiguousarray(indices, np.int32),
+            np.ascontiguousarray(data, np.float64),
+            chol.MatrixType.CSC,
+        )
+
+    def solve(self, b):
+        b = np.ascontiguousarray(b, np.float64)
+        x = np.zeros_like(b)
+        self._f.solve(b, x)
+        return x
+
+
 class _HostDirect:
     """Host state of the direct solver for one pattern: a fill-reducing ordering and the
     scalar CSC layout of the permuted full symmetric matrix, computed once; the last LU."""
@@ -496,16 +595,20 @@ class _HostDirect:
             if self._last is not None and np.array_equal(self._last[0], data):
                 return self._last[1], data
         A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+        chol = _cholespy()
         try:
             if not np.all(np.isfinite(data)):
                 raise RuntimeError("non-finite matrix")
-            lu = self._spla.splu(
-                A,
-                permc_spec="NATURAL",
-                diag_pivot_thresh=0.0,
-                options={"SymmetricMode": True},
-            )
-        except RuntimeError:
+            if chol is not None:  # optional CHOLMOD backend (supernodal Cholesky)
+                lu = _CholmodFactor(chol, self.n, self.indptr, self.indices, data)
+            else:
+                lu = self._spla.splu(
+                    A,
+                    permc_spec="NATURAL",
+                    diag_pivot_thresh=0.0,
+                    options={"SymmetricMode": True},
+                )
+        except (RuntimeError, ValueError):  # SuperLU: singular; CHOLMOD: not positive definite
             lu = None
         with self._lock:
             self._last = (data, lu)
@@ -540,14 +643,28 @@ def solve_direct(
 ) -> SparseSolution:
     """Solve ``H x = b`` (``H`` SPD) by a sparse direct factorisation on the host.
 
+    Optional backend: when the ``cholespy`` package (CHOLMOD) is importable, the host
+    factorisation is CHOLMOD's supernodal Cholesky of the same permuted matrix instead of
+    SuperLU (measured 1.5x faster on city10000's 30 000 unknowns; SciPy SuperLU stays the
+    fallback; ``JAXSLAM_HOST_SOLVER=superlu`` forces it). A non-positive-definite ``H`` then
+    fails (``converged = False``) where SuperLU's LU could still solve an indefinite one.
+
     The system is permuted by a minimum-degree ordering (SuperLU's ``MMD_AT_PLUS_A``, computed
     once per pattern from the structure) and factorised by SciPy's ``splu`` with diagonal pivots
     (``SymmetricMode``; for SPD ``H`` that is ``LDLᵀ`` in LU form) through ``jax.pure_callback``;
     the CSC layout is a precomputed gather, so a call costs one numeric factorisation and two
     triangular solves. The host computes in float64 and returns ``b``'s dtype. Differentiable in
     ``H`` and ``b`` (forward and reverse) through ``jax.lax.custom_linear_solve``: the adjoint
-    solve reuses the forward factorisation. Under ``jax.vmap`` problems are solved one after the
-    other on the host (``vmap_method="sequential"``).
+    solve reuses the forward factorisation.
+
+    Under ``jax.vmap`` the host receives the whole batch in one call
+    (``vmap_method="expand_dims"``) and factorises all members at once with a block Cholesky
+    vectorised across the batch: a minimum-degree ordering of the poses, the block fill and the
+    elimination tree's levels are computed once per pattern (``pattern.block_cholesky()``), and
+    each level's 3x3 pivots, ``L_ik = H_ik L_kk⁻ᵀ`` and ``H_ij -= L_ik L_jkᵀ`` updates run as
+    NumPy operations over (blocks × batch). Members share the symbolic analysis, not the
+    values; each member gets its own ``converged`` (a non-positive pivot or a large backward
+    error fails only that member). A batch of one uses the SuperLU path.
 
     Failure (singular or indefinite ``H``, non-finite values) gives ``converged = False`` and
     ``x = 0``; with ``throw=True`` it raises instead (``eqx.error_if``; not under ``vmap``).
@@ -565,13 +682,32 @@ def solve_direct(
     )
 
     def cb(diag, off, rhs):
-        x, rn, ok = host.solve(diag, off, rhs)
-        return np.asarray(x, dt), np.asarray(rn, dt), np.asarray(ok)
+        diag, off, rhs = np.asarray(diag), np.asarray(off), np.asarray(rhs)
+        if diag.ndim == 3 and rhs.ndim == 2:  # not under vmap
+            x, rn, ok = host.solve(diag, off, rhs)
+            return np.asarray(x, dt), np.asarray(rn, dt), np.asarray(ok)
+        # under vmap (expand_dims): leading batch axes, size 1 where an operand is unbatched
+        lead = np.broadcast_shapes(diag.shape[:-3], off.shape[:-3], rhs.shape[:-2])
+        B = int(np.prod(lead))
+        bd = lambda a, k: np.broadcast_to(a, lead + a.shape[a.ndim - k :]).reshape(
+            (B,) + a.shape[a.ndim - k :]
+        )
+        D, O, R = bd(diag, 3), bd(off, 3), bd(rhs, 2)
+        if B == 1:
+            x, rn, ok = host.solve(D[0], O[0], R[0])
+            x, rn, ok = np.asarray(x)[None], np.asarray([rn]), np.asarray([ok])
+        else:
+            x, rn, ok = H.pattern.block_cholesky().solve_batch(D, O, R)
+        return (
+            np.asarray(x, dt).reshape(lead + rhs.shape[-2:]),
+            np.asarray(rn, dt).reshape(lead),
+            np.asarray(ok).reshape(lead),
+        )
 
     Hs = jax.lax.stop_gradient(H)
 
     def _solve(_, rhs):
-        x, rn, ok = jax.pure_callback(cb, shapes, Hs.diag, Hs.off, rhs, vmap_method="sequential")
+        x, rn, ok = jax.pure_callback(cb, shapes, Hs.diag, Hs.off, rhs, vmap_method="expand_dims")
         return x, (rn, ok)
 
     x, (rn, ok) = jax.lax.custom_linear_solve(
@@ -580,6 +716,285 @@ def solve_direct(
     if throw:
         x = eqx.error_if(x, ~ok, "solve_direct: H is singular or not positive definite")
     return SparseSolution(x=x, num_steps=jnp.zeros((), jnp.int32), residual_norm=rn, converged=ok)
+
+
+# --------------------------------------------------------------------------------------------
+# Block Cholesky in JAX on a precomputed symbolic analysis (vectorised across a batch)
+# --------------------------------------------------------------------------------------------
+
+
+def _block_ordering(pattern: BlockPattern) -> np.ndarray:
+    """A fill-reducing ordering of the poses (minimum degree on the block graph, via SuperLU's
+    ``MMD_AT_PLUS_A`` on a diagonally dominant matrix with that structure): ``order[k]`` is the
+    pose eliminated k-th."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    N = pattern.num_poses
+    r = np.concatenate([pattern.rows, pattern.cols]).astype(np.int64)
+    c = np.concatenate([pattern.cols, pattern.rows]).astype(np.int64)
+    S = sp.csc_matrix((np.ones(r.size), (r, c)), shape=(N, N))
+    S = (S + sp.identity(N, format="csc") * float(N + 1)).tocsc()
+    lu = spla.splu(
+        S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}
+    )
+    return np.argsort(lu.perm_c)
+
+
+class _Level(NamedTuple):
+    cols: np.ndarray  # (n,) permuted columns eliminated at this level (= their diagonal slots)
+    off_slots: np.ndarray  # (m,) slots of the L blocks (i, k) of those columns, by column
+    off_col: np.ndarray  # (m,) index into ``cols`` of each block's column k
+    off_row: np.ndarray  # (m,) permuted row i of each block
+    col_has: np.ndarray  # indices into ``cols`` of the columns with off-diagonal blocks
+    col_start: np.ndarray  # their first block in ``off_*`` (for reduceat)
+    row_perm: np.ndarray  # (m,) blocks sorted by row, for the forward scatter
+    row_uniq: np.ndarray  # the distinct rows
+    row_start: np.ndarray  # first sorted block of each distinct row
+    # W_ii -= Σ L_ik L_ikᵀ over the level's blocks, grouped by row i (row_perm/row_uniq/start)
+    # W_ij -= L_ik L_jkᵀ (i > j) in rounds whose targets are distinct (plain fancy assignment)
+    upd_rounds: tuple  # of (a, b, t): indices into the level's blocks, target slots
+
+
+def _ro(a) -> np.ndarray:
+    a = np.ascontiguousarray(a)
+    a.setflags(write=False)
+    return a
+
+
+def _ri(a) -> np.ndarray:
+    return _ro(np.asarray(a, dtype=np.int64).reshape(-1))
+
+
+def _starts(sorted_keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if sorted_keys.size == 0:
+        return _ri([]), _ri([])
+    first = np.concatenate([[True], sorted_keys[1:] != sorted_keys[:-1]])
+    return _ri(sorted_keys[first]), _ri(np.flatnonzero(first))
+
+
+class _BlockCholesky:
+    """Symbolic block Cholesky ``P H Pᵀ = L Lᵀ`` of a pattern (host, computed once), and a
+    NumPy numeric factorisation/solve vectorised across a batch of matrices on the pattern.
+
+    Ordering: :func:`_block_ordering`. The block structure of ``L`` comes from the elimination
+    tree (``struct(k) = A's rows below k ∪ ⋃_children struct(c) \\ {k}``); columns are grouped
+    by their height in the tree (leaves first), so the columns of one level do not depend on
+    each other and are eliminated together. Storage: one ``(num_slots, 3, 3, B)`` array
+    (batch last, so every operation is a contiguous elementwise loop over the batch): slots
+    ``0..N-1`` are the diagonal blocks (holding ``L_kk⁻¹`` after factorisation), the rest the
+    off-diagonal blocks ``L_ik`` (row ``i`` > column ``k``, permuted indices).
+    """
+
+    def __init__(self, pattern: BlockPattern):
+        N = pattern.num_poses
+        order = _block_ordering(pattern) if pattern.num_pairs else np.arange(N)
+        inv = np.empty(N, np.int64)
+        inv[order] = np.arange(N)
+        pr = inv[pattern.rows.astype(np.int64)]
+        pc = inv[pattern.cols.astype(np.int64)]
+        lo_row, lo_col = np.maximum(pr, pc), np.minimum(pr, pc)
+        below: list[list[int]] = [[] for _ in range(N)]
+        for a, k in zip(lo_row.tolist(), lo_col.tolist()):
+            below[k].append(a)
+        struct: list[list[int]] = [[] for _ in range(N)]
+        children: list[list[int]] = [[] for _ in range(N)]
+        parent = np.full(N, -1, np.int64)
+        for k in range(N):
+            s = set(below[k])
+            for ch in children[k]:
+                s.update(struct[ch])
+            s.discard(k)
+            struct[k] = sorted(s)
+            if struct[k]:
+                parent[k] = struct[k][0]
+                children[struct[k][0]].append(k)
+        height = np.zeros(N, np.int64)
+        for k in range(N):  # children come before parents in elimination order
+            if parent[k] >= 0:
+                height[parent[k]] = max(height[parent[k]], height[k] + 1)
+        slot: dict[tuple[int, int], int] = {}
+        raw = []
+        nslot = N
+        for h in range(int(height.max()) + 1 if N else 0):
+            cols = np.flatnonzero(height == h)
+            off_slots, off_col, off_row, upd_a, upd_b, upd_t = [], [], [], [], [], []
+            for c_local, k in enumerate(cols.tolist()):
+                base = len(off_slots)
+                s = struct[k]
+                for i in s:
+                    slot[(i, k)] = nslot
+                    off_slots.append(nslot)
+                    off_col.append(c_local)
+                    off_row.append(i)
+                    nslot += 1
+                for a in range(len(s)):
+                    for b in range(a):
+                        upd_a.append(base + a)
+                        upd_b.append(base + b)
+                        upd_t.append((s[a], s[b]))
+            raw.append((cols, off_slots, off_col, off_row, upd_a, upd_b, upd_t))
+        self.levels: list[_Level] = []
+        for cols, off_slots, off_col, off_row, upd_a, upd_b, upd_t in raw:
+            off_col = np.asarray(off_col, np.int64)
+            off_row = np.asarray(off_row, np.int64)
+            col_has, col_start = _starts(off_col)
+            rp = np.argsort(off_row, kind="stable")
+            row_uniq, row_start = _starts(off_row[rp])
+            t = np.asarray([slot[(i, j)] for i, j in upd_t], np.int64)
+            ua, ub = np.asarray(upd_a, np.int64), np.asarray(upd_b, np.int64)
+            # round of each update = its rank among the updates of the same target
+            up = np.argsort(t, kind="stable")
+            ts = t[up]
+            first = np.concatenate([[True], ts[1:] != ts[:-1]]) if ts.size else ts.astype(bool)
+            start = np.maximum.accumulate(np.where(first, np.arange(ts.size), 0))
+            rnd = np.empty_like(t)
+            rnd[up] = np.arange(ts.size) - start
+            rounds = tuple(
+                (_ri(ua[rnd == q]), _ri(ub[rnd == q]), _ri(t[rnd == q]))
+                for q in range(int(rnd.max()) + 1 if rnd.size else 0)
+            )
+            self.levels.append(
+                _Level(
+                    cols=_ri(cols),
+                    off_slots=_ri(off_slots),
+                    off_col=_ri(off_col),
+                    off_row=_ri(off_row),
+                    col_has=col_has,
+                    col_start=col_start,
+                    row_perm=_ri(rp),
+                    row_uniq=row_uniq,
+                    row_start=row_start,
+                    upd_rounds=rounds,
+                )
+            )
+        self.num_poses = N
+        self.order = _ri(order)
+        self.inv = _ri(inv)
+        self.num_slots = nslot
+        self.pair_slot = _ri([slot[(a, k)] for a, k in zip(lo_row.tolist(), lo_col.tolist())])
+        self.pair_flip = _ro(np.asarray(pr < pc, dtype=bool))  # the lower block is off[p]ᵀ
+        self.num_levels = len(self.levels)
+        self.pattern = pattern
+        by = []
+        for idx in (pattern.rows.astype(np.int64), pattern.cols.astype(np.int64)):
+            o = np.argsort(idx, kind="stable")
+            by.append((_ri(o), *_starts(idx[o])))
+        self._by_row_col = tuple(by)
+
+    # -- numeric (NumPy, float64, batch last) ---------------------------------------------------
+
+    @staticmethod
+    def _chol3_inv(D):
+        """``L⁻¹`` of the Cholesky factors of SPD 3x3 blocks ``D (n, 3, 3, B)``, and which
+        were positive definite ``(n, B)`` (failed ones get finite garbage)."""
+        pos = lambda t: (t > 0) & np.isfinite(t)
+        t0 = D[:, 0, 0]
+        ok = pos(t0)
+        l00 = np.sqrt(np.where(ok, t0, 1.0))
+        l10, l20 = D[:, 1, 0] / l00, D[:, 2, 0] / l00
+        t1 = D[:, 1, 1] - l10 * l10
+        ok &= pos(t1)
+        l11 = np.sqrt(np.where(pos(t1), t1, 1.0))
+        l21 = (D[:, 2, 1] - l20 * l10) / l11
+        t2 = D[:, 2, 2] - l20 * l20 - l21 * l21
+        ok &= pos(t2)
+        l22 = np.sqrt(np.where(pos(t2), t2, 1.0))
+        M = np.zeros_like(D)
+        M[:, 0, 0] = 1.0 / l00
+        M[:, 1, 1] = 1.0 / l11
+        M[:, 2, 2] = 1.0 / l22
+        M[:, 1, 0] = -l10 * M[:, 0, 0] / l11
+        M[:, 2, 1] = -l21 * M[:, 1, 1] / l22
+        M[:, 2, 0] = -(l20 * M[:, 0, 0] + l21 * M[:, 1, 0]) / l22
+        return M, ok
+
+    def factor(self, diag: np.ndarray, off: np.ndarray):
+        """Factor ``B`` matrices: ``diag (B, N, 3, 3)``, ``off (B, P, 3, 3)``; returns the
+        factor storage ``W (num_slots, 3, 3, B)`` and ``ok (B,)`` (positive pivots, finite)."""
+        B = diag.shape[0]
+        W = np.zeros((self.num_slots, 3, 3, B))
+        W[: self.num_poses] = np.moveaxis(diag, 0, -1)[self.order]
+        if off.shape[1]:
+            offT = np.moveaxis(off, 0, -1)  # (P, 3, 3, B)
+            W[self.pair_slot] = np.where(
+                self.pair_flip[:, None, None, None], np.swapaxes(offT, 1, 2), offT
+            )
+        ok = np.all(np.isfinite(diag), axis=(1, 2, 3)) & np.all(np.isfinite(off), axis=(1, 2, 3))
+        with np.errstate(all="ignore"):
+            for lv in self.levels:
+                M, okl = self._chol3_inv(W[lv.cols])
+                ok &= np.all(okl, axis=0)
+                W[lv.cols] = M
+                if lv.off_slots.size:
+                    Lik = np.einsum("nijb,nkjb->nikb", W[lv.off_slots], M[lv.off_col])
+                    W[lv.off_slots] = Lik
+                    sq = np.einsum("nijb,nkjb->nikb", Lik, Lik)[lv.row_perm]
+                    if lv.row_uniq.size == sq.shape[0]:
+                        W[lv.row_uniq] -= sq
+                    else:
+                        W[lv.row_uniq] -= np.add.reduceat(sq, lv.row_start, axis=0)
+                    for a, b, t in lv.upd_rounds:
+                        W[t] -= np.einsum("nijb,nkjb->nikb", Lik[a], Lik[b])
+        return W, ok
+
+    def solve(self, W: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Solve with the factors: ``b (B, N, 3)`` → ``x (B, N, 3)``."""
+        y = np.moveaxis(b, 0, -1)[self.order]  # (N, 3, B)
+        with np.errstate(all="ignore"):
+            for lv in self.levels:  # L y = P b
+                yk = np.einsum("nijb,njb->nib", W[lv.cols], y[lv.cols])
+                y[lv.cols] = yk
+                if lv.off_slots.size:
+                    t = np.einsum("nijb,njb->nib", W[lv.off_slots], yk[lv.off_col])[lv.row_perm]
+                    if lv.row_uniq.size == t.shape[0]:
+                        y[lv.row_uniq] -= t
+                    else:
+                        y[lv.row_uniq] -= np.add.reduceat(t, lv.row_start, axis=0)
+            for lv in reversed(self.levels):  # Lᵀ x = y
+                s = y[lv.cols]
+                if lv.off_slots.size:
+                    t = np.einsum("nijb,nib->njb", W[lv.off_slots], y[lv.off_row])
+                    s[lv.col_has] -= np.add.reduceat(t, lv.col_start, axis=0)
+                y[lv.cols] = np.einsum("nijb,nib->njb", W[lv.cols], s)
+        return np.moveaxis(y[self.inv], -1, 0)
+
+    def matvec(self, diag, off, x):
+        """``H x`` for a batch: ``diag (B, N, 3, 3)``, ``off (B, P, 3, 3)``, ``x (B, N, 3)``."""
+        p = self.pattern
+        y = np.einsum("bnij,bnj->bni", diag, x)
+        if p.num_pairs:
+            r, c = p.rows.astype(np.int64), p.cols.astype(np.int64)
+            up = np.einsum("bpij,bpj->bpi", off, x[:, c])
+            lo = np.einsum("bpji,bpj->bpi", off, x[:, r])
+            for (o, u, st), v in zip(self._by_row_col, (up, lo)):
+                y[:, u] += np.add.reduceat(v[:, o], st, axis=1)
+        return y
+
+    def solve_batch(self, diag, off, b):
+        """Factor and solve ``B`` systems; ``(x, ‖Hx - b‖₂, ok)`` per member, with the normwise
+        backward error test of :class:`_HostDirect` (``x = 0`` where it fails)."""
+        diag = np.asarray(diag, np.float64)
+        off = np.asarray(off, np.float64)
+        b = np.asarray(b, np.float64)
+        W, ok = self.factor(diag, off)
+        x = self.solve(W, b)
+        ok &= np.all(np.isfinite(x), axis=(1, 2))
+        x = np.where(ok[:, None, None], x, 0.0)
+        res = self.matvec(diag, off, x) - b
+        rn = np.sqrt(np.sum(res * res, axis=(1, 2)))
+        p = self.pattern
+        cs = np.abs(diag).sum(axis=2)  # (B, N, 3) column sums of |H|
+        if p.num_pairs:
+            aoff = np.abs(off)
+            (o_r, u_r, s_r), (o_c, u_c, s_c) = self._by_row_col
+            cs[:, u_c] += np.add.reduceat(aoff.sum(axis=2)[:, o_c], s_c, axis=1)
+            cs[:, u_r] += np.add.reduceat(aoff.sum(axis=3)[:, o_r], s_r, axis=1)
+        anorm = cs.reshape(cs.shape[0], -1).max(axis=1)
+        denom = anorm * np.abs(x).sum(axis=(1, 2)) + np.abs(b).sum(axis=(1, 2))
+        ok &= rn <= 1e-8 * np.maximum(denom, np.finfo(float).tiny)
+        x = np.where(ok[:, None, None], x, 0.0)
+        return x, np.where(ok, rn, np.inf), ok
 
 
 # --------------------------------------------------------------------------------------------

@@ -3,7 +3,10 @@
 ``H = JᵀJ`` and ``g = Jᵀr`` assembled as 3×3 blocks on a fixed pattern (built once on the host),
 a matrix-free product, block-Jacobi preconditioned CG in JAX, and a host sparse direct solve
 (SciPy SuperLU through ``jax.pure_callback``, with ``lax.custom_linear_solve`` so gradients are
-an adjoint solve). See ``bench/sparse_solve.py`` for measured times.
+an adjoint solve; under ``jax.vmap`` the host factorises the whole batch at once with a block
+Cholesky vectorised across it, on a symbolic analysis shared by the pattern). ``assemble``
+builds the matrix from arbitrary per-edge 6x6 blocks (e.g. exact Hessians). See
+``bench/sparse_solve.py`` and ``bench/posegraph_batch.py`` for measured times.
 """
 
 from ._sparse import (
@@ -12,6 +15,7 @@ from ._sparse import (
     SparseSolution as SparseSolution,
     add_prior as add_prior,
     as_lineax_operator as as_lineax_operator,
+    assemble as assemble,
     block_jacobi as block_jacobi,
     block_jacobi_operator as block_jacobi_operator,
     damp as damp,
@@ -26,6 +30,7 @@ __all__ = [
     "BlockSparseMatrix",
     "SparseSolution",
     "add_prior",
+    "assemble",
     "as_lineax_operator",
     "block_jacobi",
     "block_jacobi_operator",

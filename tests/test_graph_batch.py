@@ -1,0 +1,211 @@
+"""Batched sparse solves: ``jax.vmap`` of ``sparse.solve_direct`` / ``graph.solve_sparse`` over
+problems sharing one BlockPattern (the host factorises the whole batch with a block Cholesky
+vectorised across it).
+
+Oracles: numpy.linalg.solve of the dense matrices, numpy.linalg.cholesky for the fill pattern,
+and the unbatched (SuperLU) solves of each member.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_graph_implicit import _loop_graph
+
+from jaxslam import graph, io
+from jaxslam.graph import sparse
+from jaxslam.graph._implicit import solve_sparse_implicit
+
+
+def _pattern_and_systems(B, seed=0, N=9):
+    """B random SPD systems on one pattern: a chain, a loop, repeated pairs, i > j and a self
+    edge."""
+    i = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 2, 6, 5, 4, 3])
+    j = np.array([1, 2, 3, 4, 5, 6, 7, 8, 0, 6, 2, 1, 4, 7])
+    pattern = sparse.BlockPattern(i, j, N)
+    rng = np.random.default_rng(seed)
+    E = i.size
+    r = rng.normal(size=(B, E, 3))
+    Ji = rng.normal(size=(B, E, 3, 3))
+    Jj = rng.normal(size=(B, E, 3, 3))
+    H, g = jax.vmap(lambda a, b, c: sparse.normal_equations(pattern, a, b, c))(r, Ji, Jj)
+    H = jax.vmap(lambda h: sparse.damp(h, 1e-3, mode="identity"))(H)
+    return pattern, H, g
+
+
+_batched_direct = jax.jit(jax.vmap(sparse.solve_direct))
+_single_direct = jax.jit(sparse.solve_direct)
+
+
+def test_vmapped_direct_solve_equals_dense_and_isolates_a_failed_member():
+    B = 5
+    pattern, H, g = _pattern_and_systems(B)
+    # member 3 indefinite: only it may fail
+    H = eqx.tree_at(lambda m: m.diag, H, H.diag.at[3, 4].add(-1e3 * jnp.eye(3)))
+    sol = _batched_direct(H, g)
+    ok = np.asarray(sol.converged)
+    np.testing.assert_array_equal(ok, [True, True, True, False, True])
+    np.testing.assert_array_equal(np.asarray(sol.x[3]), 0.0)
+    for b in range(B):
+        Hb = jax.tree.map(lambda a: a[b], H)
+        if b != 3:
+            ref = np.linalg.solve(np.asarray(Hb.todense()), np.asarray(g[b]).reshape(-1))
+            np.testing.assert_allclose(np.asarray(sol.x[b]).reshape(-1), ref, rtol=1e-10)
+            single = _single_direct(Hb, g[b])  # the unbatched SuperLU path
+            np.testing.assert_allclose(np.asarray(sol.x[b]), np.asarray(single.x), rtol=1e-10)
+            assert float(sol.residual_norm[b]) < 1e-10 * float(jnp.linalg.norm(g[b]))
+
+
+def test_vmap_over_right_hand_sides_only_and_gradients():
+    pattern, H, g = _pattern_and_systems(1, seed=1)
+    H1 = jax.tree.map(lambda a: a[0], H)
+    bs = jnp.stack([g[0], 2.0 * g[0], -g[0] + 1.0])
+    sol = jax.vmap(lambda b: sparse.solve_direct(H1, b))(bs)  # H unbatched: broadcast on host
+    A = np.asarray(H1.todense())
+    for k in range(3):
+        ref = np.linalg.solve(A, np.asarray(bs[k]).reshape(-1))
+        np.testing.assert_allclose(np.asarray(sol.x[k]).reshape(-1), ref, rtol=1e-10)
+    # reverse mode under vmap: d/db of wᵀ H⁻¹ b is H⁻¹ w (the adjoint solve, also batched)
+    w = jnp.arange(1.0, 1.0 + bs[0].size).reshape(bs[0].shape)
+    grads = jax.vmap(jax.grad(lambda b: jnp.sum(w * sparse.solve_direct(H1, b).x)))(bs)
+    ref = np.linalg.solve(A.T, np.asarray(w).reshape(-1))
+    for k in range(3):
+        np.testing.assert_allclose(np.asarray(grads[k]).reshape(-1), ref, rtol=1e-9)
+
+
+def test_symbolic_factor_covers_the_dense_cholesky_fill():
+    pattern, H, _ = _pattern_and_systems(1, seed=2)
+    sym = pattern.block_cholesky()
+    N = pattern.num_poses
+    order = np.asarray(sym.order)
+    np.testing.assert_array_equal(np.sort(order), np.arange(N))
+    A = np.asarray(jax.tree.map(lambda a: a[0], H).todense())
+    idx = (3 * order[:, None] + np.arange(3)).reshape(-1)
+    L = np.linalg.cholesky(A[np.ix_(idx, idx)])
+    blocks = {(a, c) for lv in sym.levels for a, c in zip(lv.off_row, lv.cols[lv.off_col])}
+    nz = np.abs(L.reshape(N, 3, N, 3)).max(axis=(1, 3)) > 1e-12
+    for a in range(N):
+        for c in range(a):
+            if nz[a, c]:
+                assert (a, c) in blocks, f"fill block ({a}, {c}) missing from the symbolic L"
+    assert sym.num_slots == N + len(blocks)
+    # each level only depends on lower levels: a column's blocks point to later levels
+    level_of = np.empty(N, int)
+    for h, lv in enumerate(sym.levels):
+        level_of[lv.cols] = h
+    for h, lv in enumerate(sym.levels):
+        assert np.all(level_of[lv.off_row] > h)
+
+
+@pytest.fixture(scope="module")
+def loop_batch():
+    g = _loop_graph(seed=4)
+    G, p0 = graph.from_io(g)
+    pattern = sparse.BlockPattern(np.asarray(G.i), np.asarray(G.j), G.num_poses)
+    rng = np.random.default_rng(5)
+    dz = 0.03 * rng.normal(size=(4,) + G.z.shape)
+    graphs = jax.vmap(lambda d: eqx.tree_at(lambda t: t.z, G, G.z + d))(jnp.asarray(dz))
+    return G, p0, pattern, graphs
+
+
+TIGHT = dict(rtol=1e-12, atol=1e-12)
+
+
+def test_vmap_of_solve_sparse_equals_single_solves_and_isolates_nan(loop_batch):
+    G, p0, pattern, graphs = loop_batch
+    bad = eqx.tree_at(lambda t: t.z, G, G.z.at[2, 1].set(jnp.nan))
+    graphs5 = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), graphs, bad)
+    starts = jnp.broadcast_to(p0, (5,) + p0.shape)
+    batched = jax.jit(
+        eqx.debug.assert_max_traces(
+            jax.vmap(lambda gg, p: graph.solve_sparse(gg, p, pattern=pattern, **TIGHT)),
+            max_traces=1,
+        )
+    )
+    sol = batched(graphs5, starts)
+    np.testing.assert_array_equal(np.asarray(sol.converged), [True] * 4 + [False])
+    assert bool(jnp.all(jnp.isfinite(sol.poses)))
+    Fs = set()
+    for b in range(4):
+        single = graph.solve_sparse(jax.tree.map(lambda a: a[b], graphs), p0, **TIGHT)
+        np.testing.assert_allclose(np.asarray(sol.poses[b]), np.asarray(single.poses), atol=1e-9)
+        assert float(sol.final_error[b]) == pytest.approx(float(single.final_error), rel=1e-10)
+        assert int(sol.num_accepted_steps[b]) == int(single.num_accepted_steps)
+        Fs.add(round(float(single.final_error), 8))
+    assert len(Fs) == 4  # distinct problems
+    sol2 = batched(graphs5, starts)  # no retrace
+    np.testing.assert_array_equal(np.asarray(sol2.poses), np.asarray(sol.poses))
+
+
+def test_vmap_of_implicit_gradients_equals_per_graph_gradients(loop_batch):
+    G, p0, pattern, graphs = loop_batch
+    target = jnp.cos(jnp.arange(p0.size, dtype=p0.dtype)).reshape(p0.shape)
+
+    def loss(z):
+        sol = solve_sparse_implicit(eqx.tree_at(lambda t: t.z, G, z), p0, pattern=pattern)
+        return jnp.sum((sol.poses - target) ** 2)
+
+    grad = jax.grad(loss)
+    zs = graphs.z[:2]
+    batched = jax.jit(jax.vmap(grad))(zs)  # batched forward and batched adjoint solves
+    single = jax.jit(grad)
+    for b in range(2):
+        ref = single(zs[b])
+        np.testing.assert_allclose(
+            np.asarray(batched[b]), np.asarray(ref), atol=1e-9 * float(jnp.max(jnp.abs(ref)))
+        )
+    assert not np.allclose(np.asarray(batched[0]), np.asarray(batched[1]))
+
+
+@pytest.mark.data
+@pytest.mark.slow  # a compile for FR079 (40 s on a heavily loaded 2-core machine)
+def test_fr079_perturbed_copies_batched_equal_single(datasets):
+    gf = io.read_g2o(datasets / "posegraph" / "FR079_P_toro.g2o")
+    G, p0 = graph.from_io(gf)
+    pattern = sparse.BlockPattern(gf.i, gf.j, G.num_poses)
+    rng = np.random.default_rng(0)
+    Linv = np.linalg.inv(gf.sqrt_info)
+    zs = gf.z[None] + np.einsum("eij,bej->bei", Linv, rng.normal(size=(3,) + gf.z.shape))
+    graphs = jax.vmap(lambda z: eqx.tree_at(lambda t: t.z, G, z))(jnp.asarray(zs))
+    starts = jnp.broadcast_to(p0, (3,) + p0.shape)
+    sol = jax.jit(jax.vmap(lambda gg, p: graph.solve_sparse(gg, p, pattern=pattern)))(
+        graphs, starts
+    )
+    assert bool(jnp.all(sol.converged))
+    for b in range(3):
+        single = graph.solve_sparse(jax.tree.map(lambda a: a[b], graphs), p0, pattern=pattern)
+        assert float(sol.final_error[b]) == pytest.approx(float(single.final_error), rel=1e-9)
+        d = np.array(sol.poses[b] - single.poses)
+        d[:, 2] = (d[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        np.testing.assert_allclose(d, 0.0, atol=1e-7)
+
+
+def test_optional_cholmod_backend_equals_superlu(monkeypatch):
+    pytest.importorskip("cholespy", reason="the optional CHOLMOD backend is not installed")
+    pattern, H, g = _pattern_and_systems(2, seed=7)
+    H1, b1 = jax.tree.map(lambda a: a[0], H), g[0]
+    # the host object itself (a jitted solve may close over an equal pattern's host from an
+    # earlier trace, so the backend is checked where it is chosen)
+    host = pattern.host_direct()
+    diag, off, b = (np.asarray(a) for a in (H1.diag, H1.off, b1))
+    ref = np.linalg.solve(np.asarray(H1.todense()), b.reshape(-1))
+    for backend in ("superlu", "cholespy"):
+        monkeypatch.setenv("JAXSLAM_HOST_SOLVER", backend)
+        host._last = None  # no factor reused across backends
+        x, _, ok = host.solve(diag, off, b)
+        assert type(host._last[1]).__name__ == (
+            "_CholmodFactor" if backend == "cholespy" else "SuperLU"
+        )
+        assert bool(ok)
+        np.testing.assert_allclose(np.asarray(x).reshape(-1), ref, rtol=1e-10)
+        # and through the jitted solve (whichever equal pattern's host it uses)
+        sol = _single_direct(H1, b1)
+        assert bool(sol.converged)
+        np.testing.assert_allclose(np.asarray(sol.x).reshape(-1), ref, rtol=1e-10)
+    # an indefinite matrix is reported, not solved silently (CHOLMOD: not positive definite)
+    bad = eqx.tree_at(lambda m: m.diag, H1, H1.diag.at[2].add(-1e3 * jnp.eye(3)))
+    host._last = None
+    x, _, ok = host.solve(np.asarray(bad.diag), off, b)
+    assert not bool(ok)
+    np.testing.assert_array_equal(np.asarray(x), 0.0)
