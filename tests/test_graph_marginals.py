@@ -105,6 +105,35 @@ def test_sparse_and_dense_match_dense_inverse(problem):
     assert np.trace(np.asarray(got[-1])) > np.trace(np.asarray(got[0]))
 
 
+def test_sparse_marginals_factorise_once(problem, monkeypatch):
+    """The 3m block columns are solved against one factorisation of H: the batched (per-member
+    factorisation) host path must not run, and the host factorises once."""
+    from jaxslam.graph import _sparse
+
+    G, truth, _ = problem
+    poses = jnp.asarray(truth + 0.01)
+
+    def no_batch(*a, **k):
+        raise AssertionError("marginals factorised H once per right-hand side")
+
+    monkeypatch.setattr(_sparse._BlockCholesky, "solve_batch", no_batch)
+    calls = []
+    factor = _sparse._HostDirect.factor
+
+    def counting(self, diag, off):
+        fresh = self._last is None or not np.array_equal(
+            self._last[0], np.concatenate([diag.reshape(-1), off.reshape(-1)])[self.src]
+        )
+        calls.append(fresh)
+        return factor(self, diag, off)
+
+    monkeypatch.setattr(_sparse._HostDirect, "factor", counting)
+    got = jax.block_until_ready(graph.marginals(G, poses, IDX))
+    assert len(calls) == 3 * len(IDX) and sum(calls) <= 1
+    want, _ = _dense_oracle(G, np.asarray(poses))
+    np.testing.assert_allclose(got, want[IDX], rtol=1e-8, atol=1e-14)
+
+
 def test_robust_marginals_use_gtsam_irls_weights(problem):
     G, truth, _ = problem
     rng = np.random.default_rng(5)

@@ -664,7 +664,9 @@ def solve_direct(
     each level's 3x3 pivots, ``L_ik = H_ik L_kk⁻ᵀ`` and ``H_ij -= L_ik L_jkᵀ`` updates run as
     NumPy operations over (blocks × batch). Members share the symbolic analysis, not the
     values; each member gets its own ``converged`` (a non-positive pivot or a large backward
-    error fails only that member). A batch of one uses the SuperLU path.
+    error fails only that member). A batch of one uses the single-matrix host path (CHOLMOD or
+    SuperLU), and so does a batch of right-hand sides against one unbatched ``H`` (factorised
+    once, then one pair of triangular solves per right-hand side).
 
     Failure (singular or indefinite ``H``, non-finite values) gives ``converged = False`` and
     ``x = 0``; with ``throw=True`` it raises instead (``eqx.error_if``; not under ``vmap``).
@@ -693,7 +695,15 @@ def solve_direct(
             (B,) + a.shape[a.ndim - k :]
         )
         D, O, R = bd(diag, 3), bd(off, 3), bd(rhs, 2)
-        if B == 1:
+        if B > 1 and int(np.prod(diag.shape[:-3])) == 1 and int(np.prod(off.shape[:-3])) == 1:
+            # one matrix, many right-hand sides (e.g. the block columns of marginals): one
+            # factorisation (the host solver keeps its last factor), one pair of triangular
+            # solves per right-hand side
+            outs = [host.solve(D[0], O[0], R[k]) for k in range(B)]
+            x = np.stack([np.asarray(o[0]) for o in outs])
+            rn = np.asarray([o[1] for o in outs])
+            ok = np.asarray([o[2] for o in outs])
+        elif B == 1:
             x, rn, ok = host.solve(D[0], O[0], R[0])
             x, rn, ok = np.asarray(x)[None], np.asarray([rn]), np.asarray([ok])
         else:
