@@ -242,16 +242,13 @@ def test_posegraph_reaches_gtsam_optimum_and_writes_g2o(tmp_path, capsys):
     assert (out / "graph.png").stat().st_size > 0
 
 
-def test_posegraph_rejects_3d_and_landmark_inputs(tmp_path, capsys):
+def test_posegraph_rejects_3d_input(tmp_path, capsys):
+    # landmark (load2D) inputs are solved jointly now: tests/test_cli_posegraph.py covers them
     f3 = tmp_path / "a.g2o"
     f3.write_text("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\n")
     assert main(["posegraph", str(f3), "--out", str(tmp_path / "o")]) == 1
-    assert "3D" in capsys.readouterr().err or True  # the reader names the 3D reader
-    sim_out = tmp_path / "s"
-    assert main(["simulate", "--out", str(sim_out), "--steps", "5", "--quiet"]) == 0
-    capsys.readouterr()
-    assert main(["posegraph", str(sim_out / "run.txt"), "--out", str(tmp_path / "o2")]) == 1
-    assert "landmark" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "a.g2o:1:" in err and "3D (SE(3))" in err
 
 
 def test_fastslam_on_a_prefix_of_the_intel_raw_log(datasets, tmp_path, capsys):
