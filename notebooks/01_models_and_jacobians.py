@@ -53,26 +53,32 @@ k1, k2, key = jr.split(key, 3)
 xs = jr.normal(k1, (n_points, 3))
 us = jnp.abs(jr.normal(k2, (n_points, 2)))
 w0 = jnp.zeros(2)
-A, W = jax.vmap(lambda x, u: models.jacobians(models.distance_turn_motion, x, u, w0))(xs, us)
-th, ud = xs[:, 2], us[:, 0]
-A_hand = jnp.stack(
-    [
-        jnp.stack([jnp.ones_like(th), jnp.zeros_like(th), -ud * jnp.sin(th)], -1),
-        jnp.stack([jnp.zeros_like(th), jnp.ones_like(th), ud * jnp.cos(th)], -1),
-        jnp.stack([jnp.zeros_like(th), jnp.zeros_like(th), jnp.ones_like(th)], -1),
-    ],
-    1,
-)
-W_hand = jnp.stack(
-    [
-        jnp.stack([jnp.cos(th), -ud * jnp.sin(th)], -1),
-        jnp.stack([jnp.sin(th), ud * jnp.cos(th)], -1),
-        jnp.stack([jnp.zeros_like(th), jnp.ones_like(th)], -1),
-    ],
-    1,
-)
-err_A = float(jnp.max(jnp.abs(A - A_hand)))
-err_W = float(jnp.max(jnp.abs(W - W_hand)))
+
+
+@jax.jit  # the cell is one compilation instead of one per eager operation
+def distance_turn_errors(xs, us):
+    A, W = jax.vmap(lambda x, u: models.jacobians(models.distance_turn_motion, x, u, w0))(xs, us)
+    th, ud = xs[:, 2], us[:, 0]
+    A_hand = jnp.stack(
+        [
+            jnp.stack([jnp.ones_like(th), jnp.zeros_like(th), -ud * jnp.sin(th)], -1),
+            jnp.stack([jnp.zeros_like(th), jnp.ones_like(th), ud * jnp.cos(th)], -1),
+            jnp.stack([jnp.zeros_like(th), jnp.zeros_like(th), jnp.ones_like(th)], -1),
+        ],
+        1,
+    )
+    W_hand = jnp.stack(
+        [
+            jnp.stack([jnp.cos(th), -ud * jnp.sin(th)], -1),
+            jnp.stack([jnp.sin(th), ud * jnp.cos(th)], -1),
+            jnp.stack([jnp.zeros_like(th), jnp.ones_like(th)], -1),
+        ],
+        1,
+    )
+    return jnp.max(jnp.abs(A - A_hand)), jnp.max(jnp.abs(W - W_hand))
+
+
+err_A, err_W = (float(e) for e in distance_turn_errors(xs, us))
 print(f"distance-turn: max |A_autodiff - A_hand| = {err_A:.1e}, max |W - W_hand| = {err_W:.1e}")
 assert err_A < 1e-12 and err_W < 1e-12
 
@@ -85,20 +91,27 @@ assert err_A < 1e-12 and err_W < 1e-12
 k1, k2, key = jr.split(key, 3)
 poses = jr.normal(k1, (n_points, 3))
 points = 3.0 * jr.normal(k2, (n_points, 2))
-Hx, Hp = jax.vmap(jax.jacfwd(models.range_bearing, argnums=(0, 1)))(poses, points)
-H = jnp.concatenate([Hx, Hp], axis=-1)
-dx, dy = points[:, 0] - poses[:, 0], points[:, 1] - poses[:, 1]
-d2 = dx**2 + dy**2
-d = jnp.sqrt(d2)
-z0 = jnp.zeros_like(d)
-H_hand = jnp.stack(
-    [
-        jnp.stack([-dx / d, -dy / d, z0, dx / d, dy / d], -1),
-        jnp.stack([dy / d2, -dx / d2, z0 - 1.0, -dy / d2, dx / d2], -1),
-    ],
-    1,
-)
-err_H = float(jnp.max(jnp.abs(H - H_hand)))
+
+
+@jax.jit
+def range_bearing_error(poses, points):
+    Hx, Hp = jax.vmap(jax.jacfwd(models.range_bearing, argnums=(0, 1)))(poses, points)
+    H = jnp.concatenate([Hx, Hp], axis=-1)
+    dx, dy = points[:, 0] - poses[:, 0], points[:, 1] - poses[:, 1]
+    d2 = dx**2 + dy**2
+    d = jnp.sqrt(d2)
+    z0 = jnp.zeros_like(d)
+    H_hand = jnp.stack(
+        [
+            jnp.stack([-dx / d, -dy / d, z0, dx / d, dy / d], -1),
+            jnp.stack([dy / d2, -dx / d2, z0 - 1.0, -dy / d2, dx / d2], -1),
+        ],
+        1,
+    )
+    return jnp.max(jnp.abs(H - H_hand))
+
+
+err_H = float(range_bearing_error(poses, points))
 print(f"range-bearing: max |H_autodiff - H_hand| = {err_H:.1e}")
 assert err_H < 1e-9
 
@@ -115,15 +128,23 @@ assert err_H < 1e-9
 alphas = jnp.array([0.01, 0.001, 0.0005, 0.01])
 b0 = filters.Gaussian(mean=jnp.zeros(3), cov=jnp.zeros((3, 3)))
 results = {}
-for hz in (10, 100):
-    n = 10 * hz
-    u = jnp.broadcast_to(jnp.array([1.0, 0.2, 1.0 / hz]), (n, 3))
+
+
+@jax.jit  # one compilation per command rate (the step count is the array shape)
+def drive(u):
+    n = u.shape[0]
     Qs = jax.vmap(lambda uu: models.velocity_noise_cov(uu, alphas))(u)
     Qc = jnp.broadcast_to(jnp.diag(jnp.array([1e-4, 1e-5])), (n, 2, 2))
-    results[hz] = (
+    return (
         filters.dead_reckon(models.velocity_motion, b0, u, Qs),
         filters.dead_reckon(models.velocity_motion, b0, u, Qc),
     )
+
+
+for hz in (10, 100):
+    n = 10 * hz
+    u = jnp.broadcast_to(jnp.array([1.0, 0.2, 1.0 / hz]), (n, 3))
+    results[hz] = drive(u)
 for hz, (prop, const) in results.items():
     s_prop = float(jnp.sqrt(jnp.trace(prop.cov[-1][:2, :2])))
     s_const = float(jnp.sqrt(jnp.trace(const.cov[-1][:2, :2])))

@@ -52,6 +52,10 @@ def gauss1(mean, var):
 
 
 H1, I1 = jnp.eye(1), jnp.eye(1)
+# One compiled update and one compiled predict serve every 1-D example (same shapes), instead of
+# dispatching each of their small operations eagerly (each eager op is its own compilation).
+kf_update = jax.jit(filters.kf_update)
+kf_predict = jax.jit(filters.kf_predict)
 
 # %% [markdown]
 # ## Worked example 1: fusing two measurements
@@ -59,7 +63,7 @@ H1, I1 = jnp.eye(1), jnp.eye(1)
 # `μ = (1·2 + 2·0)/3 = 2/3` and `σ² = 2·1/3 = 2/3`. The posterior is more certain than either.
 
 # %%
-post, info = filters.kf_update(gauss1(2.0, 2.0), jnp.array([0.0]), H1, jnp.array([[1.0]]))
+post, info = kf_update(gauss1(2.0, 2.0), jnp.array([0.0]), H1, jnp.array([[1.0]]))
 print(f"N(2, 2) ⊕ N(0, 1) -> mean {float(post.mean[0]):.6f}, var {float(post.cov[0, 0]):.6f}")
 assert np.allclose([post.mean[0], post.cov[0, 0]], [2 / 3, 2 / 3], atol=1e-12)
 
@@ -69,7 +73,7 @@ assert np.allclose([post.mean[0], post.cov[0, 0]], [2 / 3, 2 / 3], atol=1e-12)
 # The innovation `ν = 3` with `S = 10` has NIS `ν²/S = 0.9`.
 
 # %%
-post, info = filters.kf_update(gauss1(10.0, 8.0), jnp.array([13.0]), H1, jnp.array([[2.0]]))
+post, info = kf_update(gauss1(10.0, 8.0), jnp.array([13.0]), H1, jnp.array([[2.0]]))
 print(
     f"N(10, 8) ⊕ N(13, 2) -> mean {float(post.mean[0]):.6f}, var {float(post.cov[0, 0]):.6f}, "
     f"NIS {float(info.nis):.3f}"
@@ -82,7 +86,7 @@ assert np.allclose([post.mean[0], post.cov[0, 0], info.nis], [12.4, 1.6, 0.9], a
 # `B = 1`, `Q = 6`.
 
 # %%
-pred = filters.kf_predict(gauss1(8.0, 4.0), I1, jnp.array([[6.0]]), B=I1, u=jnp.array([10.0]))
+pred = kf_predict(gauss1(8.0, 4.0), I1, jnp.array([[6.0]]), B=I1, u=jnp.array([10.0]))
 print(f"N(8, 4) + N(10, 6) -> mean {float(pred.mean[0]):.6f}, var {float(pred.cov[0, 0]):.6f}")
 assert np.allclose([pred.mean[0], pred.cov[0, 0]], [18.0, 10.0], atol=1e-12)
 
@@ -97,24 +101,33 @@ assert np.allclose([pred.mean[0], pred.cov[0, 0]], [18.0, 10.0], atol=1e-12)
 q, r = 0.5, 2.0
 n_track = 40 if SMOKE else 200
 k1, k2, key = jr.split(key, 3)
-true_x = jnp.cumsum(1.0 + jnp.sqrt(q) * jr.normal(k1, (n_track,)))
-zs = (true_x + jnp.sqrt(r) * jr.normal(k2, (n_track,)))[:, None]
-track = filters.kalman_filter(
-    gauss1(0.0, 100.0),
-    zs,
-    I1,
-    H1,
-    jnp.array([[q]]),
-    jnp.array([[r]]),
-    B=I1,
-    controls=jnp.ones((n_track, 1)),
-)
+
+
+@jax.jit
+def tracker(k1, k2):
+    true_x = jnp.cumsum(1.0 + jnp.sqrt(q) * jr.normal(k1, (n_track,)))
+    zs = (true_x + jnp.sqrt(r) * jr.normal(k2, (n_track,)))[:, None]
+    track = filters.kalman_filter(
+        gauss1(0.0, 100.0),
+        zs,
+        I1,
+        H1,
+        jnp.array([[q]]),
+        jnp.array([[r]]),
+        B=I1,
+        controls=jnp.ones((n_track, 1)),
+    )
+    rmse_kf = jnp.sqrt(jnp.mean((track.filtered.mean[1:, 0] - true_x) ** 2))
+    rmse_z = jnp.sqrt(jnp.mean((zs[:, 0] - true_x) ** 2))
+    return track, rmse_kf, rmse_z
+
+
+track, rmse_kf, rmse_z = tracker(k1, k2)
 p_star = (-q + np.sqrt(q**2 + 4 * q * r)) / 2
 p_end = float(track.filtered.cov[-1, 0, 0])
 print(f"tracker: final variance {p_end:.6f}, Riccati fixed point {p_star:.6f}")
 assert abs(p_end - p_star) < 1e-9
-rmse_kf = float(jnp.sqrt(jnp.mean((track.filtered.mean[1:, 0] - true_x) ** 2)))
-rmse_z = float(jnp.sqrt(jnp.mean((zs[:, 0] - true_x) ** 2)))
+rmse_kf, rmse_z = float(rmse_kf), float(rmse_z)
 print(f"tracker RMSE {rmse_kf:.3f} vs raw measurements {rmse_z:.3f} (σ_z = {np.sqrt(r):.3f})")
 
 # %% [markdown]
@@ -131,13 +144,13 @@ print(f"tracker RMSE {rmse_kf:.3f} vs raw measurements {rmse_z:.3f} (σ_z = {np.
 # %%
 num_steps = 150 if SMOKE else 600
 config = dataclasses.replace(sim.default_landmark_config(), num_steps=num_steps)
-k1, key = jr.split(key)
-run = sim.simulate(config, key=k1)
-b0 = filters.Gaussian(mean=run.poses[0], cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8])))
 
 
-@jax.jit
-def localize_and_smooth(run):
+@jax.jit  # simulation, filter, smoother and scores: one compilation for the cell
+def localize_and_smooth(key):
+    k1, key = jr.split(key)
+    run = sim.simulate(config, key=k1)
+    b0 = filters.Gaussian(mean=run.poses[0], cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8])))
     loc = filters.localize(
         models.odometry_motion, b0, run.odometry, run.odometry_cov,
         run.z, run.ids, run.valid, run.landmarks, run.R,
@@ -145,25 +158,31 @@ def localize_and_smooth(run):
     rts = filters.smooth_localization(models.odometry_motion, loc, run.odometry, run.odometry_cov)
     Q = jnp.broadcast_to(run.odometry_cov, (run.odometry.shape[0], 3, 3))
     dr = filters.dead_reckon(models.odometry_motion, b0, run.odometry, Q)
-    return loc, rts, dr
+    results = {"dead reckoning": dr, "EKF": loc.filtered, "RTS": rts}
+    # the scores are computed in the same compiled function (one compilation for the cell)
+    nees = {
+        name: jax.vmap(metrics.nees)(run.poses[1:], g.mean[1:], g.cov[1:])
+        for name, g in results.items()
+    }  # index 0 is the (almost exact) initial belief
+    ate = {
+        name: metrics.ate(g.mean, run.poses, align=False).translation_rmse
+        for name, g in results.items()
+    }
+    nis_mean = jnp.sum(loc.nis) / jnp.sum(loc.num_updates)
+    wrapped = {
+        name: geometry.wrap_angle(g.mean[:, 2] - run.poses[:, 2]) for name, g in results.items()
+    }
+    return run, loc, rts, dr, nees, ate, nis_mean, wrapped
 
 
-loc, rts, dr = localize_and_smooth(run)
+run, loc, rts, dr, nees, ate, nis_mean, wrapped = localize_and_smooth(key)
 truth = np.asarray(run.poses)
 results = {"dead reckoning": dr, "EKF": loc.filtered, "RTS": rts}
-nees = {
-    name: np.asarray(
-        jax.vmap(metrics.nees)(run.poses[1:], g.mean[1:], g.cov[1:])
-    )  # index 0 is the (almost exact) initial belief
-    for name, g in results.items()
-}
-ate = {
-    name: float(metrics.ate(g.mean, run.poses, align=False).translation_rmse)
-    for name, g in results.items()
-}
+nees = {name: np.asarray(v) for name, v in nees.items()}
+ate = {name: float(v) for name, v in ate.items()}
 for name in results:
     print(f"{name:15s}: position RMSE {ate[name]:.3f} m, mean NEES {nees[name].mean():.2f}")
-nis_mean = float(jnp.sum(loc.nis) / jnp.sum(loc.num_updates))
+nis_mean = float(nis_mean)
 print(f"EKF mean NIS per [range, bearing] update: {nis_mean:.2f} (2 when consistent)")
 band = metrics.chi2_interval(num_steps, 3, 0.05)
 print(f"95 % band of the run-mean of {num_steps} χ²₃: [{float(band.lower):.2f}, "
@@ -178,13 +197,12 @@ m_ekf, P_ekf = np.asarray(loc.filtered.mean), np.asarray(loc.filtered.cov)
 m_rts, P_rts = np.asarray(rts.mean), np.asarray(rts.cov)
 
 
-def pose_errors(est):
-    """Per-axis errors (x, y in metres, θ in radians wrapped to [−π, π))."""
-    return np.column_stack([est[:, :2] - truth[:, :2],
-                            np.asarray(geometry.wrap_angle(est[:, 2] - truth[:, 2]))])  # fmt: skip
+def pose_errors(est, dtheta):
+    """Per-axis errors (x, y in metres, θ in radians wrapped to [−π, π), computed in the jit)."""
+    return np.column_stack([est[:, :2] - truth[:, :2], np.asarray(dtheta)])
 
 
-err_ekf, err_rts = pose_errors(m_ekf), pose_errors(m_rts)
+err_ekf, err_rts = pose_errors(m_ekf, wrapped["EKF"]), pose_errors(m_rts, wrapped["RTS"])
 sig_ekf = np.sqrt(np.diagonal(P_ekf, axis1=1, axis2=2))
 sig_rts = np.sqrt(np.diagonal(P_rts, axis1=1, axis2=2))
 inside = float(np.mean(np.abs(err_ekf[1:]) <= 3 * sig_ekf[1:]))

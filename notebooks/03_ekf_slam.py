@@ -164,7 +164,9 @@ assert np.isfinite(nis_mean) and nis_mean > 0
 # function:
 
 # %%
-if source.startswith("MRCLAM"):
+if source.startswith("MRCLAM") and SMOKE:
+    print("smoke mode: the R / 9 study (a second pass over the log) is skipped")
+elif source.startswith("MRCLAM"):
     state_t, poses_t, nis_t, nup_t = run_log(R / 9.0)
     nis_mean_t = float(nis_t.sum() / nup_t.sum())
     idx_t = np.array([k for k in np.nonzero(np.asarray(state_t.seen))[0] if int(k) + 6 in truth_lm])

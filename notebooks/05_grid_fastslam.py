@@ -22,7 +22,7 @@
 #
 # Real data come from `JAXSLAM_DATA`; without it a simulated laser run in the built-in room is
 # used (scored against its true poses) and the notebook says so. `JAXSLAM_SMOKE=1` uses 80 scans,
-# 4 particles and a 10 cm grid.
+# 4 particles and a 10 cm grid, and runs only the scan-matched proposal.
 
 # %%
 import os
@@ -125,7 +125,13 @@ def params(iterations):
 
 p0 = fastslam.init_particles(num_particles, jnp.asarray(odo_pose[0]), spec, S)
 results, scores, seconds = {}, {}, {}
-for label, iterations in (("scan-matched", 10), ("odometry", 0)):
+# Each variant is a separate compilation of the whole filter (most of a smoke run's cost), so
+# smoke mode runs only the scan-matched proposal and checks it against raw odometry; the
+# comparison with the odometry proposal runs at full size.
+variants = (("scan-matched", 10),) if SMOKE else (("scan-matched", 10), ("odometry", 0))
+if SMOKE:
+    print("smoke mode: the odometry-proposal variant is skipped (full size runs it)")
+for label, iterations in variants:
     t0 = time.perf_counter()
     res = fastslam.run(p0, inc, scans, key=jr.key(0), params=params(iterations))
     jax.block_until_ready(res)
@@ -143,7 +149,8 @@ for label, e in scores.items():
           f"{np.degrees(float(e.rotation_mean)):.2f}°{extra}")  # fmt: skip
 e_sm, e_odo = scores["scan-matched"], scores["raw odometry"]
 assert float(e_sm.translation_mean) < 0.5 * float(e_odo.translation_mean)
-assert float(e_sm.translation_mean) <= float(scores["odometry"].translation_mean)
+if "odometry" in scores:
+    assert float(e_sm.translation_mean) <= float(scores["odometry"].translation_mean)
 n_res = int(np.sum(np.asarray(results["scan-matched"].resampled)))
 print(f"scan-matched run: {n_res} resampling steps in {S} scans, final N_eff "
       f"{float(results['scan-matched'].n_eff[-1]):.1f} of {num_particles}")  # fmt: skip
@@ -159,8 +166,9 @@ traj_sm = np.asarray(results["scan-matched"].trajectory)
 al = metrics.align(jnp.asarray(ref_pose[:, :2]), jnp.asarray(traj_sm[ref_index, :2]))
 ref_in_est = np.asarray(metrics.apply_to_poses(al, jnp.asarray(ref_pose)))
 origin, res_m = np.asarray(spec.origin), float(spec.resolution)
-fig, axes = plt.subplots(1, 2, figsize=(14, 7))
-for ax, label in zip(axes, ("scan-matched", "odometry")):
+shown = [label for label in ("scan-matched", "odometry") if label in results]
+fig, axes = plt.subplots(1, len(shown), figsize=(7 * len(shown), 7), squeeze=False)
+for ax, label in zip(axes[0], shown):
     r = results[label]
     plot.occupancy_grid(np.asarray(r.map), origin=origin, resolution=res_m, ax=ax)
     t = np.asarray(r.trajectory)

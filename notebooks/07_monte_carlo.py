@@ -88,7 +88,11 @@ assert float(tuned.nees_steps_in_band) >= 0.8, "the tuned filter should be consi
 
 # %%
 slam_runs = 20 if SMOKE else 500
-slam_fn = mc.batch_fn(lambda k: mc.ekfslam_run(config, k, association="nn"), chunk_size=250)
+# chunk_size no larger than the batch: batch_fn pads the runs to a multiple of chunk_size, so a
+# chunk of 250 would make the 20 smoke runs cost 250 (the full 500 runs are two chunks either way)
+slam_fn = mc.batch_fn(
+    lambda k: mc.ekfslam_run(config, k, association="nn"), chunk_size=min(250, slam_runs)
+)
 t0 = time.perf_counter()
 slam = jax.block_until_ready(slam_fn(keys[:slam_runs]))
 print(f"{slam_runs} EKF-SLAM runs in {time.perf_counter() - t0:.1f} s (compile included)")
@@ -107,9 +111,15 @@ print(
 
 # %%
 sizes = [1, 40] if SMOKE else [1, 10, 100, 1000]
+if SMOKE:
+    print("smoke mode: timing the tuned `loc` of section 1 (its 40-run shape is already compiled; "
+          "only batch 1 compiles), not batch_fn")  # fmt: skip
 throughput = []
 for n in sizes:
-    fn = mc.batch_fn(lambda k: mc.localization_run(config, k), chunk_size=min(n, 500))
+    if SMOKE:
+        fn = lambda k: loc(k, 1.0)  # noqa: E731
+    else:
+        fn = mc.batch_fn(lambda k: mc.localization_run(config, k), chunk_size=min(n, 500))
     jax.block_until_ready(fn(keys[:n]))
     t0 = time.perf_counter()
     jax.block_until_ready(fn(keys[:n]))

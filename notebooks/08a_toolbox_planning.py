@@ -171,13 +171,20 @@ turn = jnp.full(n_steps, 0.02)
 belief = dr.dead_reckon_odometry(dist, turn, 0.05, 0.1)
 lmap = dr.local_map_init(8)
 lmap = dr.local_map_add(lmap, belief.mean[0], jnp.array([4.0, 0.6]))
+Qk = jnp.diag(jnp.array([0.05**2 * 0.25, 0.1**2 * 0.25]))  # per-metre noise of 0.25 m steps
+
+
+@jax.jit  # one compiled step reused by every iteration (not one eager dispatch per operation)
+def local_map_step(lmap, pose, next_pose):
+    lmap = dr.local_map_predict(lmap, pose, jnp.array([0.25, 0.02]), Qk)
+    q = dr.local_map_query(lmap, next_pose)
+    return dr.local_map_forget(lmap, q), q.usable[0]
+
+
 usable = []
 for k in range(n_steps):
-    Qk = jnp.diag(jnp.array([0.05**2 * 0.25, 0.1**2 * 0.25]))  # per-metre noise of 0.25 m steps
-    lmap = dr.local_map_predict(lmap, belief.mean[k], jnp.array([0.25, 0.02]), Qk)
-    q = dr.local_map_query(lmap, belief.mean[k + 1])
-    lmap = dr.local_map_forget(lmap, q)
-    usable.append(bool(q.usable[0]))
+    lmap, ok = local_map_step(lmap, belief.mean[k], belief.mean[k + 1])
+    usable.append(bool(ok))
 forget_step = usable.index(False) if False in usable else None
 print(f"the sighting is forgotten after {forget_step} steps ({0.25 * (forget_step or 0):.1f} m)")
 assert forget_step is not None
@@ -186,14 +193,22 @@ bias, dt = 0.02, 0.1
 us = jnp.concatenate([jnp.tile(jnp.array([0.0, bias, dt, 1.0]), (100, 1)),
                       jnp.tile(jnp.array([0.1, bias, dt, 0.0]), (n_steps, 1))])  # fmt: skip
 b0 = filters.Gaussian(mean=jnp.zeros(4), cov=jnp.diag(jnp.array([1e-9, 1e-9, 1e-9, 0.05**2])))
-heading = {}
-for flag in (True, False):
 
-    def step(b, u, flag=flag):
-        b = dr.zupt_step(b, u, sigma_d=0.02, sigma_g=0.01, sigma_b=1e-4, zupt=flag)
-        return b, b
 
-    heading[flag] = jax.lax.scan(step, b0, us)[1]
+@jax.jit  # both variants in one compilation
+def headings(b0, us):
+    out = {}
+    for flag in (True, False):
+
+        def step(b, u, flag=flag):
+            b = dr.zupt_step(b, u, sigma_d=0.02, sigma_g=0.01, sigma_b=1e-4, zupt=flag)
+            return b, b
+
+        out[flag] = jax.lax.scan(step, b0, us)[1]
+    return out
+
+
+heading = headings(b0, us)
 
 fig2, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5))
 m, P = np.asarray(belief.mean), np.asarray(belief.cov)

@@ -87,7 +87,8 @@ fov = 2 * math.pi * (n_beams - 1) / n_beams
 ranges = np.asarray(sim.raycast_segments(pose, walls, n_beams=n_beams, fov=fov, max_range=20.0))
 ranges = ranges + 0.005 * rng.normal(size=n_beams)
 pts, ok = features.scan_to_points(ranges, np.asarray(sim.beam_angles(n_beams, fov)))
-world = np.asarray(jax.vmap(lambda q: geometry.transform_from(pose, q))(jnp.asarray(pts)))
+# jitted: one compilation instead of one per eager operation of the vmapped transform
+world = np.asarray(jax.jit(jax.vmap(geometry.transform_from, (None, 0)))(pose, jnp.asarray(pts)))
 segs = features.split_and_merge(world, ok, wrap=True)
 for k in range(segs.num_segments):
     print(

@@ -41,3 +41,18 @@ def datasets() -> pathlib.Path:
     if not d.is_dir():
         pytest.fail(f"JAXSLAM_DATA={d} is not a directory")
     return d
+
+
+def pytest_collection_modifyitems(config, items):
+    """Scheduling groups for ``pytest-xdist --dist loadgroup`` (the README's command): each test
+    file is one group (its compiled functions are shared within one worker process), except that
+    every notebook is its own group — they are the longest tests, run in subprocesses and share
+    nothing — and they are queued first so that no worker is left alone with them at the end."""
+    nb = [it for it in items if it.nodeid.startswith("tests/test_notebooks.py")]
+    rest = [it for it in items if not it.nodeid.startswith("tests/test_notebooks.py")]
+    for it in nb:
+        it.add_marker(pytest.mark.xdist_group(it.nodeid))
+    for it in rest:
+        if not any(True for _ in it.iter_markers("xdist_group")):
+            it.add_marker(pytest.mark.xdist_group(it.nodeid.split("::")[0]))
+    items[:] = nb + rest

@@ -193,8 +193,6 @@ def test_bad_input(getkey):
         alignment.ransac_align(src[:, :1], tgt, key=getkey(), num_trials=4, threshold=0.1)
     with pytest.raises(BAD, match="threshold"):
         alignment.ransac_align(src, tgt, key=getkey(), num_trials=4, threshold=jnp.ones(2))
-    with pytest.raises(Exception, match="threshold"):
-        alignment.ransac_align(src, tgt, key=getkey(), num_trials=4, threshold=-1.0)
     with pytest.raises(BAD, match="num_trials"):
         alignment.ransac_align(src, tgt, key=getkey(), num_trials=0, threshold=0.1)
     with pytest.raises(BAD, match="source_valid"):
@@ -205,24 +203,34 @@ def test_bad_input(getkey):
         alignment.ransac_align(
             src, tgt, key=getkey(), num_trials=4, threshold=0.1, candidates=jnp.zeros((3, 2))
         )
+    # The run-time checks (inside the compiled function) use the shapes and static arguments of
+    # the recovery tests above, so they reuse those compilations instead of compiling their own.
+    src40, tgt40, *_ = _problem(0)
+    with pytest.raises(Exception, match="threshold"):
+        jax.block_until_ready(
+            alignment.ransac_align(
+                src40, tgt40, key=getkey(), num_trials=2000, threshold=-1.0,
+                source_valid=jnp.ones(40, bool),
+            )
+        )  # fmt: skip
     with pytest.raises(Exception, match="source_valid must keep"):
-        alignment.ransac_align(
-            src,
-            tgt,
-            key=getkey(),
-            num_trials=4,
-            threshold=0.1,
-            source_valid=jnp.array([True, False, False, False, False]),
-        )
+        jax.block_until_ready(
+            alignment.ransac_align(
+                src40, tgt40, key=getkey(), num_trials=2000, threshold=0.1,
+                source_valid=jnp.asarray(np.arange(40) < 1),
+            )
+        )  # fmt: skip
+    cand = np.stack([np.arange(50), np.arange(50)], 1)
+    cand[1, 1] = 99  # out of range for 50 target points
     with pytest.raises(Exception, match="out of range"):
-        alignment.ransac_align(
-            src,
-            tgt,
-            key=getkey(),
-            num_trials=4,
-            threshold=0.1,
-            candidates=jnp.array([[0, 0], [1, 9]]),
-        )
+        jax.block_until_ready(
+            alignment.ransac_align(
+                np.vstack([src40] * 2)[:50],
+                np.vstack([tgt40] * 2)[:50], key=getkey(),
+                num_trials=alignment.ransac_trials(0.999, 0.4), threshold=THRESH,
+                candidates=jnp.asarray(cand),
+            )
+        )  # fmt: skip
 
 
 def test_plot_alignment():

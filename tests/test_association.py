@@ -16,6 +16,12 @@ from jaxslam.filters._ekf_slam import DROPPED, INITIALISED, REJECTED, UPDATED
 
 R0 = jnp.diag(jnp.array([0.05**2, 0.01**2]))
 
+# Compiled once per file (eager dispatch of chi2_ppf and the Mahalanobis distances costs far more
+# than one compile, and the threshold scan below calls NN 200 times); same functions, same checks.
+_nn = jax.jit(filters.associate_nn)
+_jcbb = jax.jit(filters.associate_jcbb)
+_maha_all = jax.jit(jax.vmap(filters._ekf_slam._mahalanobis_all, in_axes=(None, 0, None)))
+
 
 def two_landmark_state(pose_cov, landmarks=((5.0, 0.0), (5.0, 1.0)), L=3, motion_q=None):
     st = filters.init_slam_state(filters.Gaussian(mean=jnp.zeros(3), cov=jnp.asarray(pose_cov)), L)
@@ -33,7 +39,7 @@ def test_nn_decisions_and_distances():
         models.range_bearing(jnp.zeros(3), jnp.array([5.0, 0.02])),  # close to slot 0
         models.range_bearing(jnp.zeros(3), jnp.array([2.0, -3.0])),  # far from both: new
     ]
-    slot, event, d2 = filters.associate_nn(st, zs[0], R0)
+    slot, event, d2 = _nn(st, zs[0], R0)
     assert int(event) == UPDATED and int(slot) == 0
     # d² against a NumPy computation with the dense H of slot 0
     zhat = np.asarray(models.range_bearing(st.mean[:3], st.mean[3:5]))
@@ -42,21 +48,26 @@ def test_nn_decisions_and_distances():
     nu = np.asarray(zs[0]) - zhat
     np.testing.assert_allclose(d2[0], nu @ np.linalg.solve(S, nu), rtol=1e-9)
     assert np.isinf(float(d2[2]))  # unseen slot is masked
-    slot, event, _ = filters.associate_nn(st, zs[1], R0)
+    slot, event, _ = _nn(st, zs[1], R0)
     assert int(event) == INITIALISED and int(slot) == 2
     # between the gate and the new-landmark threshold: rejected
     gate, new = (scipy.stats.chi2.ppf(p, 2) for p in (0.99, 0.999))
     for dy in np.linspace(0.0, 0.5, 201):
         z = models.range_bearing(jnp.zeros(3), jnp.array([5.0, dy]))
-        slot, event, d2 = filters.associate_nn(st, z, R0)
+        slot, event, d2 = _nn(st, z, R0)
         d = float(jnp.min(d2))
         if gate < d < new:
             assert int(event) == REJECTED and int(slot) == -1
             break
     else:
         pytest.fail("no measurement fell between the two thresholds")
-    full = two_landmark_state(np.diag([1e-4, 1e-4, 1e-6]), L=2)
-    slot, event, _ = filters.associate_nn(full, zs[1], R0)
+    # all slots taken (a third landmark far from both the measurement and the others fills the
+    # last slot; same slot count as above, so the compiled NN is reused)
+    full = two_landmark_state(
+        np.diag([1e-4, 1e-4, 1e-6]), landmarks=((5.0, 0.0), (5.0, 1.0), (-4.0, 4.0)), L=3
+    )
+    assert bool(jnp.all(full.seen))
+    slot, event, _ = _nn(full, zs[1], R0)
     assert int(event) == DROPPED and int(slot) == -1
 
 
@@ -67,9 +78,9 @@ def test_jcbb_beats_nn_under_correlated_pose_error():
     st = two_landmark_state(np.diag([1e-6, 1e-6, 1e-8]), motion_q=np.diag([1e-3, 0.25, 1e-6]))
     true_pose = jnp.array([0.0, 0.8, 0.0])
     z = jnp.stack([models.range_bearing(true_pose, jnp.array(m)) for m in ((5.0, 0.0), (5.0, 1.0))])
-    nn = [int(filters.associate_nn(st, z[k], R0)[0]) for k in range(2)]
+    nn = [int(_nn(st, z[k], R0)[0]) for k in range(2)]
     assert nn == [0, 0]
-    jc = filters.associate_jcbb(st, z, jnp.array([True, True]), R0)
+    jc = _jcbb(st, z, jnp.array([True, True]), R0)
     np.testing.assert_array_equal(jc, [0, 1])
 
 
@@ -112,7 +123,7 @@ def test_jcbb_host_equals_brute_force_enumeration():
         z = jnp.stack([models.range_bearing(pose, jnp.array(lms[p])) for p in pick])
         z = z + jnp.asarray(rng.normal(0, [0.05, 0.01], (3, 2)))
         valid = jnp.array([True, True, trial != 2])
-        d2, nu, Hx, Hm = jax.vmap(lambda zk: filters._ekf_slam._mahalanobis_all(st, zk, R0))(z)
+        d2, nu, Hx, Hm = _maha_all(st, z, R0)
         gate = scipy.stats.chi2.ppf(0.99, 2)
         thr = scipy.stats.chi2.ppf(0.99, 2 * np.arange(1, 4))
         args = tuple(np.asarray(a) for a in (d2, nu, Hx, Hm, st.cov, R0, valid))

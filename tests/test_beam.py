@@ -40,10 +40,15 @@ def _numpy_mixture(z, zs, w, sigma, lam, z_max):
 # --------------------------------------------------------------------------------------------
 
 
+# module level, z* and the weights as arguments: one compilation for all parametrizations
+_components = jax.jit(grid.beam_component_log_densities)
+_mixture = jax.jit(grid.beam_log_prob)
+
+
 @pytest.mark.parametrize("zs", [0.05, 2.5, 7.9, Z_MAX])
 def test_each_component_integrates_to_one(zs):
     p = _params()
-    comp = jax.jit(lambda z: grid.beam_component_log_densities(z, jnp.full_like(z, zs), p))
+    comp = lambda z: _components(z, jnp.full_like(z, zs), p)
     dens = lambda z, i: float(np.exp(np.asarray(comp(jnp.asarray([z])))[0, i]))
     opts = dict(limit=200, epsabs=1e-10, epsrel=1e-8)
     hit, _ = integrate.quad(lambda z: dens(z, 0), 0, Z_MAX, points=[zs], **opts)
@@ -62,7 +67,7 @@ def test_each_component_integrates_to_one(zs):
 def test_mixture_is_a_probability_measure(zs):
     # unnormalised weights: the model divides by their sum
     p = _params(z_hit=1.4, z_short=0.3, z_max=0.1, z_rand=0.2)
-    f = jax.jit(lambda z: grid.beam_log_prob(z, jnp.full_like(z, zs), p))
+    f = lambda z: _mixture(z, jnp.full_like(z, zs), p)
     dens = lambda z: float(np.exp(np.asarray(f(jnp.asarray([z])))[0]))
     area, _ = integrate.quad(dens, 0, Z_MAX, points=[zs], limit=200, epsabs=1e-10)
     atom = dens(Z_MAX)

@@ -22,21 +22,33 @@ def last_json(out: str) -> dict:
 # the demo's figures and numbers: tests/test_cli_demo.py
 
 
-def test_simulate_writes_a_file_gtsam_reads(tmp_path, capsys):
-    out = tmp_path / "s"
-    rc = main(["simulate", "--out", str(out), "--steps", "30", "--json", "--quiet"])
-    cap = capsys.readouterr()
-    assert rc == 0, cap.err
-    res = last_json(cap.out)
-    assert cap.err == ""  # --quiet
+@pytest.fixture(scope="module")
+def sim40(tmp_path_factory):
+    """One ``jaxslam simulate --steps 40`` run, shared by the tests that read its files (each
+    in-process CLI call compiles its own simulation; the same 40 steps as
+    tests/test_cli_posegraph.py and tests/test_cli_ekfslam.py)."""
+    import contextlib
+    import io as _io
+
+    out = tmp_path_factory.mktemp("sim40") / "s"
+    stdout, stderr = _io.StringIO(), _io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = main(["simulate", "--out", str(out), "--steps", "40", "--json", "--quiet"])
+    assert rc == 0, stderr.getvalue()
+    return out, last_json(stdout.getvalue()), stderr.getvalue()
+
+
+def test_simulate_writes_a_file_gtsam_reads(sim40):
+    out, res, err = sim40
+    assert err == ""  # --quiet
     graph, initial = gtsam.load2D(str(out / "run.txt"))
     assert graph.size() == res["odometry_edges"] + res["sightings"]
-    assert res["odometry_edges"] == 30 and res["poses"] == 31
+    assert res["odometry_edges"] == 40 and res["poses"] == 41
     truth = io.read_tum(out / "truth.tum")
     import dataclasses
 
     run = sim.simulate(
-        dataclasses.replace(sim.default_landmark_config(), num_steps=30), key=jr.key(0)
+        dataclasses.replace(sim.default_landmark_config(), num_steps=40), key=jr.key(0)
     )
     np.testing.assert_allclose(truth.pose, np.asarray(run.poses), atol=1e-9)
     ours = io.read_load2d(out / "run.txt")
@@ -132,19 +144,17 @@ def test_console_entry_point_json_is_last_stdout_line(tmp_path):
     assert help_.returncode == 0 and "demo" in help_.stdout and "inspect" in help_.stdout
 
 
-def test_ekfslam_on_a_simulated_load2d_run(tmp_path, capsys):
-    sim_out, out = tmp_path / "s", tmp_path / "e"
-    assert main(["simulate", "--out", str(sim_out), "--steps", "60", "--quiet"]) == 0
-    capsys.readouterr()
+def test_ekfslam_on_a_simulated_load2d_run(sim40, tmp_path, capsys):
+    sim_out, out = sim40[0], tmp_path / "e"
     rc = main(["ekfslam", str(sim_out / "run.txt"), "--out", str(out), "--json"])
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     res = last_json(cap.out)
-    assert res["steps"] == 61  # a zero-motion first step for pose 0, then 60 odometry edges
+    assert res["steps"] == 41  # a zero-motion first step for pose 0, then 40 odometry edges
     est = io.read_tum(out / "trajectory.tum")
     truth = io.read_tum(sim_out / "truth.tum")
-    assert est.pose.shape == truth.pose.shape == (61, 3)
-    np.testing.assert_array_equal(est.timestamp, np.arange(61))  # load2D: the pose id
+    assert est.pose.shape == truth.pose.shape == (41, 3)
+    np.testing.assert_array_equal(est.timestamp, np.arange(41))  # load2D: the pose id
     err = np.linalg.norm(est.pose[:, :2] - truth.pose[:, :2], axis=1)
     chained = io.read_load2d(sim_out / "run.txt").poses  # dead reckoning of the same odometry
     err_dr = np.linalg.norm(chained[:, :2] - truth.pose[:, :2], axis=1)
@@ -184,16 +194,19 @@ def test_ekfslam_rejects_a_broken_odometry_chain(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_ekfslam_mrclam_landmark_map(datasets, tmp_path, capsys):
-    """MRCLAM robot 1 with a priori noise: the reference NumPy EKF-SLAM reaches 0.094 m."""
+    """MRCLAM robot 1 with a priori noise: the reference NumPy EKF-SLAM reaches 0.094 m on the
+    whole run (97890 steps). CI cost: a 20000-step prefix (``--max-steps``), in which all 15
+    landmarks are already mapped (a 10000-step prefix maps only 11); its SE(2)-aligned map RMSE
+    is 0.148 m (measured; the run is deterministic), inside the same 0.15 m bound."""
     rc = main(["ekfslam", str(datasets / "landmark" / "MRCLAM_Dataset1"), "--out", str(tmp_path),
-               "--json", "--quiet"])  # fmt: skip
+               "--json", "--quiet", "--max-steps", "20000"])  # fmt: skip
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     res = last_json(cap.out)
-    assert res["steps"] == 97890 and res["landmarks"] == 15
+    assert res["steps"] == 20000 and res["landmarks"] == 15
     assert res["landmark_rmse"] < 0.15
     rows = (tmp_path / "trajectory.tum").read_text().splitlines()
-    assert sum(1 for r in rows if not r.startswith("#")) == 97890
+    assert sum(1 for r in rows if not r.startswith("#")) == 20000
 
 
 def small_loop_g2o(path, n=12, seed=0):

@@ -92,16 +92,24 @@ def test_posegraph_bad_robust_spec_is_a_usage_error(ring_file, tmp_path, capsys,
     assert "--robust" in err and msg in err and spec in err
 
 
-def test_posegraph_with_landmarks_matches_gtsam(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def landmark_run(tmp_path_factory):
+    """One simulated load2D run (``jaxslam simulate --steps 40``, odometry + bearing-range
+    sightings), shared by the landmark tests below (each CLI simulate call compiles anew)."""
+    sim_out = tmp_path_factory.mktemp("sim")
+    assert main(["simulate", "--out", str(sim_out), "--steps", "40", "--quiet"]) == 0
+    return sim_out / "run.txt"
+
+
+def test_posegraph_with_landmarks_matches_gtsam(landmark_run, tmp_path, capsys):
     """A simulated load2D run (odometry + bearing-range sightings): joint LM over poses and
     landmarks from the file's start and from the EKF-SLAM estimate, against gtsam LM."""
     import gtsam
 
     from jaxslam import io
 
-    sim_out = tmp_path / "sim"
-    assert main(["simulate", "--out", str(sim_out), "--steps", "40", "--quiet"]) == 0
-    run = sim_out / "run.txt"
+    run = landmark_run
+    capsys.readouterr()
     results = {}
     for init in ("odometry", "ekfslam"):
         out = tmp_path / init
@@ -129,13 +137,12 @@ def test_posegraph_with_landmarks_matches_gtsam(tmp_path, capsys):
         assert results[init]["final_error"] == pytest.approx(f_gtsam, rel=1e-4)
 
 
-def test_posegraph_landmark_option_errors(ring_file, tmp_path, capsys):
+def test_posegraph_landmark_option_errors(ring_file, landmark_run, tmp_path, capsys):
     assert main(["posegraph", str(ring_file[0]), "--out", str(tmp_path / "c"), "--init",
                  "ekfslam"]) == 2  # fmt: skip
     assert "needs landmark sightings" in capsys.readouterr().err
-    sim_out = tmp_path / "sim"
-    assert main(["simulate", "--out", str(sim_out), "--steps", "5", "--quiet"]) == 0
-    run = str(sim_out / "run.txt")
+    run = str(landmark_run)
     assert main(["posegraph", run, "--out", str(tmp_path / "a"), "--init", "lago"]) == 2
+    assert "--init lago applies to pose-only graphs" in capsys.readouterr().err
     assert main(["posegraph", run, "--out", str(tmp_path / "b"), "--robust", "huber:1"]) == 2
-    capsys.readouterr()
+    assert "--robust applies to pose-only graphs" in capsys.readouterr().err

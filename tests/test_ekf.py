@@ -488,8 +488,10 @@ def test_grad_of_log_likelihood_matches_finite_differences(short_run):
 
     log_sig = jnp.log(jnp.array([0.03, 0.015, 0.008, 0.12, 0.025]))
     theta = jnp.concatenate([log_sig, m0])
-    f = jax.jit(total_ll)
-    g = jax.jit(jax.grad(total_ll))(theta)
+    # one compilation for both the gradient and the finite-difference evaluations
+    vg = jax.jit(jax.value_and_grad(total_ll))
+    f = lambda t: vg(t)[0]
+    g = vg(theta)[1]
     assert np.all(np.isfinite(g))
     eps = 1e-6
     fd = np.array(

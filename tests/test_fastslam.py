@@ -315,10 +315,16 @@ def test_bad_input_is_a_clear_error(laser_run):
 
 @pytest.mark.slow
 def test_intel_raw_prefix_against_gmapping(datasets):
-    """First 200 scans of Intel raw (the robot drives from scan ~25), 10 particles at 10 cm, the
+    """First 200 scans of Intel raw (the robot drives from scan ~25), 6 particles at 10 cm, the
     CLI's GMapping-style configuration (kernel score, 0.5 m / 0.25 rad updates, matching in
-    between), float32. Relation error to GMapping's matched poses over the 9 matched scans must
-    meet the issue's bound (0.10 m / 2 deg) and beat raw odometry by a wide margin."""
+    between) with 15 hill-climbing iterations instead of 25, float32. Relation error to
+    GMapping's matched poses over the 9 relations of the 10 matched scans must meet the issue's
+    bound (0.10 m / 2 deg) and beat raw odometry by a wide margin.
+
+    Cost is particles x iterations per scan (the matcher dominates): 6 x 15 is 36% of the CLI's
+    10 x 25. The step halves after every non-improving iteration (0.1 m / 2^10 < 0.1 mm), so 15
+    iterations leave room for 5 moves. Measured with this configuration: 0.082 m / 0.72 deg
+    (odometry 0.522 m / 13.3 deg); 5 particles on 180 scans gave 0.104 m (fails the bound)."""
     from jaxslam.cli._fastslam import fastslam_params
 
     d = datasets / "laser"
@@ -329,8 +335,9 @@ def test_intel_raw_prefix_against_gmapping(datasets):
     prev = jnp.concatenate([odo_pose[:1], odo_pose[:-1]], axis=0)
     inc = jax.vmap(geometry.between)(prev, odo_pose)  # increment ending at each scan (0 first)
     spec = grid.spec_from_poses(fr.odom_pose[:S], resolution=0.1, max_range=15.0, margin=2.0)
-    params = fastslam_params(fr, spec, 10)
-    p0 = fastslam.init_particles(10, odo_pose[0], spec, S)
+    N = 6
+    params = fastslam_params(fr, spec, N, iterations=15)
+    p0 = fastslam.init_particles(N, odo_pose[0], spec, S)
     z = jnp.asarray(fr.ranges[:S], jnp.float32)
     res = fastslam.run(p0, inc, z, key=jr.key(0), params=params, check_extent=False)
     traj = np.asarray(res.trajectory, np.float64)

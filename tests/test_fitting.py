@@ -28,10 +28,16 @@ def test_true_noise_matches_the_simulator():
     np.testing.assert_allclose(true.measurement_cov, cfg.R, rtol=1e-12)
 
 
-def test_gradient_equals_finite_differences():
-    runs = make_runs(3, 12, seed=4)
+@pytest.fixture(scope="module")
+def runs12():
+    """3 runs x 12 steps, shared by the gradient and loss-curve tests (one simulation compile)."""
+    return make_runs(3, 12, seed=4)
+
+
+def test_gradient_equals_finite_differences(runs12):
+    runs = runs12
     loss = jax.jit(fitting.localization_nll)
-    g = jax.grad(fitting.localization_nll)(START, runs)
+    g = jax.jit(jax.grad(fitting.localization_nll))(START, runs)
     flat, unravel = jax.flatten_util.ravel_pytree(START)
     gflat, _ = jax.flatten_util.ravel_pytree(g)
     eps = 1e-5
@@ -41,8 +47,8 @@ def test_gradient_equals_finite_differences():
         np.testing.assert_allclose(gflat[k], fd, rtol=1e-5, atol=1e-6)
 
 
-def test_gradient_descent_loss_curve_decreases():
-    runs = make_runs(3, 20, seed=5)
+def test_gradient_descent_loss_curve_decreases(runs12):
+    runs = runs12
     res = jax.jit(lambda p, d: fitting.gradient_descent(fitting.localization_nll, p, d, steps=40))(
         START, runs
     )

@@ -30,7 +30,7 @@ def test_gradient_without_resampling_equals_finite_differences(runs8):
     runs, keys = runs8, jr.split(jr.key(2), 2)
     loss = lambda s: fitting.particle_nll(s, (runs, keys), num_particles=32, resample="never")
     p = jnp.log(jnp.array([0.2, 0.03]))
-    g = jax.grad(loss)(p)
+    g = jax.jit(jax.grad(loss))(p)
     f = jax.jit(loss)
     eps = 1e-6
     fd = [(f(p.at[k].add(eps)) - f(p.at[k].add(-eps))) / (2 * eps) for k in range(2)]

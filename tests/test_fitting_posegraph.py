@@ -74,7 +74,7 @@ def test_scaling_every_information_does_not_move_the_optimum(small, solve_one):
 def test_gradient_through_the_solve_matches_finite_differences(small):
     loss = jax.jit(fitting.solved_pose_loss)
     p0 = TRUE.with_ratio(jnp.log(2.0))
-    g = jax.grad(fitting.solved_pose_loss)(p0, small)
+    g = jax.jit(jax.grad(fitting.solved_pose_loss))(p0, small)
     flat, unravel = jax.flatten_util.ravel_pytree(p0)
     gflat, _ = jax.flatten_util.ravel_pytree(g)
     eps = 1e-5
@@ -116,7 +116,7 @@ def test_true_pose_nll_fit_recovers_both_scales():
     data = make(16, seed=3, side=4)
     # float64 finite-difference check of the gradient (closed form: d/dlogσ = n − Σ r²/σ²)
     start = fitting.PoseGraphNoise.from_sigmas(2.5 * SO, SL / 2.5)
-    g = jax.grad(fitting.true_pose_nll)(start, data)
+    g = jax.jit(jax.grad(fitting.true_pose_nll))(start, data)
     r = jax.vmap(true_pose_residuals)(data)
     loop = np.asarray(data.is_loop)
     r, so0, sl0 = np.asarray(r), 2.5 * SO, SL / 2.5

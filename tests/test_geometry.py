@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from jax.test_util import check_grads
 
 from jaxslam import geometry as g
@@ -99,21 +99,62 @@ def test_bearing_wrap_regression_from_hypothesis():
     assert -math.pi <= bo < math.pi
 
 
-@settings(max_examples=60, deadline=None)
+def _log_closed_form(p):
+    """Independent numpy oracle for log: v = V(θ)⁻¹ t, V⁻¹ = [[a, θ/2], [-θ/2, a]] with the exact
+    a = (θ/2) / tan(θ/2) (no cancellation at tiny θ, unlike gtsam's form; a = 1 at θ = 0)."""
+    x, y, th = (float(v) for v in p)
+    # below 1e-150, 1 - θ²/12 rounds to 1 (and θ/2 may underflow to 0 for subnormal θ)
+    a = 1.0 if abs(th) < 1e-150 else (0.5 * th) / math.tan(0.5 * th)
+    return np.array([a * x + 0.5 * th * y, -0.5 * th * x + a * y, th])
+
+
+def _exp_closed_form(xi):
+    """Independent numpy oracle for exp: t = V(ω) v, V = [[A, -B], [B, A]], with the exact
+    A = sin ω / ω and B = (1 - cos ω) / ω written as 2 sin²(ω/2) / ω (cancellation-free)."""
+    vx, vy, w = (float(v) for v in xi)
+    A, B = (1.0, 0.0) if w == 0.0 else (math.sin(w) / w, 2.0 * math.sin(0.5 * w) ** 2 / w)
+    return np.array([A * vx - B * vy, B * vx + A * vy, w])
+
+
+# gtsam's Logmap/Expmap evaluate (R·t - t)/θ-type differences, which cancel catastrophically for
+# tiny |θ|: their own rounding error is ~ε·|t|/|θ| (ε = 2.2e-16), > 1e-7 once |θ| < ~1e-7 at
+# |t| ~ 50 (hypothesis found x=34.3, y=-40.6, θ=-1.24e-10, where gtsam is off by 2.8e-5 while
+# our Taylor branch is exact to 1e-15). There the oracle is the closed-form series instead;
+# above _GTSAM_OK (|t| ≤ 71 here) gtsam's error is ≤ 71·4ε/1e-6 ≈ 6e-8 < atol.
+_GTSAM_OK = 1e-6
+
+
+@settings(max_examples=40, deadline=None)
 @given(poses, poses)
+@example(
+    jnp.array([34.31529840464023, -40.633731114210526, -1.2409604118433102e-10]),
+    jnp.array([1.0, 2.0, 0.5]),
+)
 def test_against_gtsam(a, b):
     A, B = gtsam_pose(a), gtsam_pose(b)
     assert_pose_close(compose(a, b), np_pose(A.compose(B)), atol=1e-9)
     assert_pose_close(between(a, b), np_pose(A.between(B)), atol=1e-9)
     assert_pose_close(inverse(a), np_pose(A.inverse()), atol=1e-9)
     xi = np.asarray(log(a))
+    well_conditioned = abs(float(a[2])) >= _GTSAM_OK
     if abs(float(a[2])) < np.pi - 1e-9:  # on the seam gtsam says +π where we say -π
-        # gtsam switches to a cruder series below |θ| ~ 1e-5 (errors ~1e-8 · |t|)
-        np.testing.assert_allclose(xi, gtsam.Pose2.Logmap(A), atol=1e-7)
-    assert_pose_close(exp(jnp.asarray(xi)), np_pose(gtsam.Pose2.Expmap(xi)), atol=1e-7)
+        ref = gtsam.Pose2.Logmap(A) if well_conditioned else _log_closed_form(a)
+        np.testing.assert_allclose(xi, ref, atol=1e-7)
+    ref = np_pose(gtsam.Pose2.Expmap(xi)) if well_conditioned else _exp_closed_form(xi)
+    assert_pose_close(exp(jnp.asarray(xi)), ref, atol=1e-7)
     p = np.asarray(b[:2])
     np.testing.assert_allclose(tf_from(a, b[:2]), A.transformFrom(gtsam.Point2(*p)), atol=1e-9)
     np.testing.assert_allclose(tf_to(a, b[:2]), A.transformTo(gtsam.Point2(*p)), atol=1e-9)
+
+
+def test_log_exp_tiny_angle_against_closed_form():
+    """The regime where gtsam is ill-conditioned, checked deterministically (incl. θ = 0)."""
+    rng = np.random.default_rng(7)
+    for th in (0.0, 1e-300, -1.24e-10, 3e-9, -5e-8, 9e-7):
+        a = np.array([*rng.uniform(-50, 50, 2), th])
+        xi = np.asarray(log(jnp.asarray(a)))
+        np.testing.assert_allclose(xi, _log_closed_form(a), atol=1e-12, rtol=0)
+        np.testing.assert_allclose(exp(jnp.asarray(xi)), _exp_closed_form(xi), atol=1e-12, rtol=0)
 
 
 # ---------------------------------------------------------------- group identities (properties)
@@ -211,18 +252,23 @@ def _args(name, theta):
 THETAS = [0.7, 1e-7, 0.0, np.pi - 1e-2, -np.pi + 1e-2, np.pi - 1e-12, -np.pi]
 
 
-@pytest.mark.parametrize("theta", THETAS)
 @pytest.mark.parametrize("name", sorted(FUNCS))
-def test_derivatives(name, theta):
-    f, _ = FUNCS[name]
-    args = _args(name, theta)
-    if abs(theta) < np.pi - 1e-3:
-        check_grads(f, args, order=2, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
-    for k in range(len(args)):
-        jf = jax.jacfwd(f, argnums=k)(*args)
-        jr_ = jax.jacrev(f, argnums=k)(*args)
-        assert bool(jnp.all(jnp.isfinite(jf)))
-        np.testing.assert_allclose(jf, jr_, atol=1e-12)
+def test_derivatives(name):
+    # one test per function, all θ in a loop: the shapes are the same for every θ, so the jitted
+    # function and its jacobians compile once per function instead of running eagerly 7 times
+    f, nargs = FUNCS[name]
+    fj = jax.jit(f)
+    jacs = [
+        (jax.jit(jax.jacfwd(f, argnums=k)), jax.jit(jax.jacrev(f, argnums=k))) for k in range(nargs)
+    ]
+    for theta in THETAS:
+        args = _args(name, theta)
+        if abs(theta) < np.pi - 1e-3:
+            check_grads(fj, args, order=2, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
+        for jfwd, jrev in jacs:
+            jf, jr_ = jfwd(*args), jrev(*args)
+            assert bool(jnp.all(jnp.isfinite(jf))), (name, theta)
+            np.testing.assert_allclose(jf, jr_, atol=1e-12, err_msg=f"{name} θ={theta}")
 
 
 @pytest.mark.parametrize("name", sorted(FUNCS))
@@ -245,12 +291,13 @@ def test_jit_and_vmap_agree(name):
 def test_float32_works():
     a = jnp.array([0.4, -1.2, 1e-5], dtype=jnp.float32)
     b = jnp.array([1.0, 0.5, 0.2], dtype=jnp.float32)
-    for f in (g.compose, g.between):
+    # the module's jitted maps: one float32 compile each instead of op-by-op dispatch
+    for f in (compose, between):
         assert f(a, b).dtype == jnp.float32
-    xi = g.log(a)
+    xi = log(a)
     assert xi.dtype == jnp.float32
-    np.testing.assert_allclose(g.exp(xi), a, atol=1e-5)
-    grad = jax.grad(lambda p: jnp.sum(g.log(p)))(a)
+    np.testing.assert_allclose(exp(xi), a, atol=1e-5)
+    grad = jax.jit(jax.grad(lambda p: jnp.sum(g.log(p))))(a)
     assert bool(jnp.all(jnp.isfinite(grad)))
 
 

@@ -30,12 +30,16 @@ REFERENCE_F0 = {
 }
 
 _error = jax.jit(graph.error)
+# every real file is padded to city10000's size (the largest), so _error compiles once for all
+# thirteen files instead of once per shape; F of a padded graph equals the unpadded F (pad edges
+# are masked), so the reference and gtsam comparisons are unchanged
+PAD = dict(num_poses=10000, num_edges=20687)
 
 
 @pytest.mark.parametrize("name", sorted(REFERENCE_F0))
 def test_error_at_file_start_matches_reference_and_gtsam(name, datasets):
     path = datasets / "posegraph" / name
-    G, poses0 = graph.from_io(io.read_g2o(path))
+    G, poses0 = graph.from_io(io.read_g2o(path), **PAD)
     F = float(_error(G, poses0))
     assert F == pytest.approx(REFERENCE_F0[name], rel=5e-6)  # the table's 6 digits
     g_gtsam, initial = gtsam.readG2o(str(path), False)
@@ -45,7 +49,7 @@ def test_error_at_file_start_matches_reference_and_gtsam(name, datasets):
 @pytest.mark.parametrize("name", ["CSAIL_P_toro.graph", "FR079_P_toro.graph", "FRH_P_toro.graph"])
 def test_error_of_toro_files_matches_gtsam_load2d(name, datasets):
     path = datasets / "posegraph" / name
-    G, poses0 = graph.from_io(io.read_toro(path))
+    G, poses0 = graph.from_io(io.read_toro(path), **PAD)
     g_gtsam, initial = gtsam.load2D(str(path), noiseFormat=gtsam.NoiseFormat.NoiseFormatTORO)
     assert float(_error(G, poses0)) == pytest.approx(g_gtsam.error(initial), rel=1e-9)
 

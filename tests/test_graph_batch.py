@@ -15,7 +15,6 @@ from test_graph_implicit import _loop_graph
 
 from jaxslam import graph, io
 from jaxslam.graph import sparse
-from jaxslam.graph._implicit import solve_sparse_implicit
 
 
 def _pattern_and_systems(B, seed=0, N=9):
@@ -138,24 +137,8 @@ def test_vmap_of_solve_sparse_equals_single_solves_and_isolates_nan(loop_batch):
     np.testing.assert_array_equal(np.asarray(sol2.poses), np.asarray(sol.poses))
 
 
-def test_vmap_of_implicit_gradients_equals_per_graph_gradients(loop_batch):
-    G, p0, pattern, graphs = loop_batch
-    target = jnp.cos(jnp.arange(p0.size, dtype=p0.dtype)).reshape(p0.shape)
-
-    def loss(z):
-        sol = solve_sparse_implicit(eqx.tree_at(lambda t: t.z, G, z), p0, pattern=pattern)
-        return jnp.sum((sol.poses - target) ** 2)
-
-    grad = jax.grad(loss)
-    zs = graphs.z[:2]
-    batched = jax.jit(jax.vmap(grad))(zs)  # batched forward and batched adjoint solves
-    single = jax.jit(grad)
-    for b in range(2):
-        ref = single(zs[b])
-        np.testing.assert_allclose(
-            np.asarray(batched[b]), np.asarray(ref), atol=1e-9 * float(jnp.max(jnp.abs(ref)))
-        )
-    assert not np.allclose(np.asarray(batched[0]), np.asarray(batched[1]))
+# vmap of the implicit gradients: tests/test_graph_implicit.py (it reuses that module's compiled
+# per-graph gradient as the oracle, one compile fewer than here)
 
 
 @pytest.mark.data

@@ -68,11 +68,11 @@ def problem():
     vg = jax.jit(jax.value_and_grad(loss_sparse, argnums=(0, 1, 2), has_aux=True))
     (_, sol), grads = vg(G.z, G.sqrt_info, p0)
     value = lambda z, L, q0: vg(z, L, q0)[0][0]
-    return G, p0, pattern, loss, value, grads, sol
+    return G, p0, pattern, loss, value, grads, sol, (loss_sparse, vg)
 
 
 def test_gradients_match_central_finite_differences(problem, getkey):
-    G, p0, _, loss, value, (gz, gL, gq), sol = problem
+    G, p0, _, loss, value, (gz, gL, gq), sol, _ = problem
     assert bool(sol.converged)
     assert float(sol.initial_error) > 3 * float(sol.final_error)  # a real solve
     # a random direction in each argument; real edges and poses only would hide the masking,
@@ -95,7 +95,7 @@ def test_gradients_match_central_finite_differences(problem, getkey):
 
 
 def test_gradients_equal_dense_optimistix_implicit_adjoint(problem):
-    G, p0, _, loss, _, (gz, gL, _), _ = problem
+    G, p0, _, loss, _, (gz, gL, _), _, _ = problem
 
     def loss_dense(z, L):
         Gz = eqx.tree_at(lambda t: (t.z, t.sqrt_info), G, (z, L))
@@ -111,7 +111,7 @@ def test_gradients_equal_dense_optimistix_implicit_adjoint(problem):
 
 
 def test_exact_hessian_equals_dense_autodiff_and_is_not_gauss_newton(problem):
-    G, p0, pattern, _, _, _, sol = problem
+    G, p0, pattern, _, _, _, sol, _ = problem
     x = sol.poses
     n = p0.size
 
@@ -130,6 +130,25 @@ def test_exact_hessian_equals_dense_autodiff_and_is_not_gauss_newton(problem):
     assert np.max(np.abs(Hs - gn)[off]) > 1e-3 * np.max(np.abs(gn[off]))
     # the objective is what solve_sparse minimised: its gradient vanishes at the solution
     assert np.max(np.abs(g)) < 1e-6 * np.max(np.abs(dense))
+
+
+def test_vmap_of_implicit_gradients_equals_per_graph_gradients(problem):
+    """vmap of the implicit gradient (batched forward and batched adjoint solves on one pattern)
+    equals each graph's own gradient. Moved from test_graph_batch.py so that the per-graph
+    gradients are this module's compiled ``vg`` (one compile fewer); the graph is the padded
+    one, so padding under vmap is covered too."""
+    G, p0, _, _, _, _, _, (loss_sparse, vg) = problem
+    rng = np.random.default_rng(5)
+    dz = 0.03 * rng.normal(size=(2,) + G.z.shape) * np.asarray(G.mask)[None, :, None]
+    zs = G.z[None] + jnp.asarray(dz)  # two perturbed copies (real edges only)
+    grad_z = jax.grad(lambda z: loss_sparse(z, G.sqrt_info, p0)[0])
+    batched = jax.jit(jax.vmap(grad_z))(zs)
+    for b in range(2):
+        ref = vg(zs[b], G.sqrt_info, p0)[1][0]
+        np.testing.assert_allclose(
+            np.asarray(batched[b]), np.asarray(ref), atol=1e-9 * float(jnp.max(jnp.abs(ref)))
+        )
+    assert not np.allclose(np.asarray(batched[0]), np.asarray(batched[1]))
 
 
 def test_assemble_equals_dense_block_loops():

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 from jaxslam import graph, io
@@ -12,6 +15,7 @@ from jaxslam import graph, io
 gtsam = pytest.importorskip("gtsam")
 
 INITS = [graph.spanning_tree_initialize, graph.lago_initialize]
+_error = jax.jit(graph.error)
 
 
 # --- independent NumPy SE(2) oracle (not the library's geometry) ---
@@ -163,7 +167,7 @@ def test_lago_positions_minimise_F_given_orientations():
     g, _ = _sim_graph(np.random.default_rng(5), noise=0.05)
     pg, _ = graph.from_io(g)
     poses = jnp.asarray(graph.lago_initialize(g))
-    grad = jax.grad(lambda p: graph.error(pg, p))
+    grad = jax.jit(jax.grad(lambda p: graph.error(pg, p)))  # one compile, not op-by-op
     gt = np.asarray(grad(poses))[1:, :2]  # pose 0 is the gauge
     assert np.abs(gt).max() < 1e-8
     moved = poses.at[5, 0].add(0.1)
@@ -189,7 +193,7 @@ def _real_cache():
 def test_real_graphs_against_gtsam_lago(datasets, name, F_start, _real_cache):
     g = io.read_g2o(datasets / "posegraph" / name)
     pg, poses0 = graph.from_io(g)
-    F = lambda p: float(graph.error(pg, jnp.asarray(p)))
+    F = lambda p: float(_error(pg, jnp.asarray(p)))
     np.testing.assert_allclose(F(poses0), F_start, rtol=1e-5)
 
     theta_gtsam, poses_gtsam = _gtsam_lago(g)
@@ -207,6 +211,37 @@ def test_real_graphs_against_gtsam_lago(datasets, name, F_start, _real_cache):
     assert F_lago < 1e-3 * F_start
     assert F_lago < 1e-3 * F_tree
     _real_cache[name] = F_lago
+
+
+# (moved from test_graph_sparse_solve.py: same graphs, same LM compile as the test below)
+SUCCESS = int(optx.RESULTS.successful._value)
+MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
+DIVERGED = int(optx.RESULTS.nonlinear_divergence._value)
+SINGULAR = int(optx.RESULTS.singular._value)
+
+# INTEL and MITb from the file start (reference: gtsam GN throws; LM makes no progress on INTEL
+# and stops at a local minimum 385.1224 on MITb). What solve_sparse does: INTEL — LM lowers F
+# from 3.35e6 to ~9e4 in 100 steps and stops with nonlinear_max_steps_reached; MITb — LM reaches
+# the local minimum F ≈ 385.12 (best known 262.66) and reports success (it is a minimum). GN
+# reports its failure (singular / divergence) without NaN. A LAGO start fixes both
+# (test_lm_from_lago_reaches_intel_optimum_and_beats_mitb_reference).
+HARD = {"input_INTEL_g2o.g2o": 107.91906, "input_MITb_g2o.g2o": 262.66397}
+
+
+@pytest.mark.slow  # GN compiles of their own; LM shares test_lm_from_lago_...'s compiles
+@pytest.mark.parametrize("name", sorted(HARD))
+def test_hard_files_from_file_start_report_status_without_nan(name, datasets):
+    G, poses0 = graph.from_io(io.read_g2o(datasets / "posegraph" / name))
+    for solver in ("lm", "gn"):
+        sol = graph.solve_sparse(G, poses0, solver=solver)
+        assert bool(jnp.all(jnp.isfinite(sol.poses)))
+        F = float(sol.final_error)
+        assert math.isfinite(F) and F <= float(sol.initial_error)
+        assert F >= HARD[name] * (1 - 1e-6)  # never below the best known optimum
+        assert bool(sol.converged) == (int(sol.status) == SUCCESS)
+        assert int(sol.status) in (SUCCESS, MAX_STEPS, DIVERGED, SINGULAR)
+        if name == "input_MITb_g2o.g2o" and solver == "lm":
+            assert bool(sol.converged) and F == pytest.approx(385.12, rel=1e-4)  # local minimum
 
 
 @pytest.mark.slow

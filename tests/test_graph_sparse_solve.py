@@ -49,13 +49,32 @@ def _check_reaches(sol, F_star, it_gtsam):
     assert float(jnp.max(jnp.abs(sol.poses[:, 2]))) <= math.pi
 
 
+# M3500's reference value is checked once, through GN (test_gn_reaches_reference_optimum_on_m3500):
+# a second (LM) compile and solve of the same graph proved nothing more about the value.
+LM_NAMES = sorted(n for n in REFERENCE if n != "input_M3500_g2o.g2o")
+
+
+@pytest.fixture(scope="module")
+def lm_solved():
+    """Default-tolerance LM (direct) solves of the reference files, each solved once per module
+    (test_pcg_and_direct_give_the_same_optimum reuses intel's)."""
+    cache = {}
+
+    def get(datasets, name):
+        if name not in cache:
+            G, poses0 = _load(datasets, name)
+            cache[name] = (G, poses0, graph.solve_sparse(G, poses0))
+        return cache[name]
+
+    return get
+
+
 @pytest.mark.parametrize(
     "name",
-    [pytest.param(n, marks=pytest.mark.slow) if n in BIG else n for n in sorted(REFERENCE)],
+    [pytest.param(n, marks=pytest.mark.slow) if n in BIG else n for n in LM_NAMES],
 )
-def test_lm_reaches_reference_optimum_from_file_start(name, datasets):
-    G, poses0 = _load(datasets, name)
-    sol = graph.solve_sparse(G, poses0)
+def test_lm_reaches_reference_optimum_from_file_start(name, datasets, lm_solved):
+    G, poses0, sol = lm_solved(datasets, name)
     F_star, it = REFERENCE[name]
     _check_reaches(sol, F_star, it)
     assert float(sol.initial_error) == pytest.approx(float(graph.error(G, poses0)), rel=1e-12)
@@ -66,6 +85,7 @@ def test_gn_reaches_reference_optimum_on_m3500(datasets):
     sol = graph.solve_sparse(G, poses0, solver="gn")
     _check_reaches(sol, *REFERENCE["input_M3500_g2o.g2o"])
     assert int(sol.num_steps) == int(sol.num_accepted_steps)  # GN rejects nothing here
+    assert float(sol.initial_error) == pytest.approx(float(graph.error(G, poses0)), rel=1e-12)
 
 
 def _gtsam_solve(path, lm=True, tol=1e-5):
@@ -167,13 +187,20 @@ TIGHT = dict(rtol=1e-13, atol=1e-13)
 def test_small_graph_agrees_with_dense_solve_and_gtsam(loop, solver):
     g, G, poses0 = loop
     F_gt, poses_gt = _gtsam_loop_optimum(g)
+    if solver == "gn":
+        # GN on the padded shape of test_gn_on_singular_system_reports_singular_and_lm_copes
+        # (equal pattern: one GN compile for both); pad poses are held, so the real poses and F
+        # are compared with gtsam as for LM
+        G, poses0 = graph.from_io(g, num_edges=G.num_edges + 4, num_poses=G.num_poses + 3)
     sol = graph.solve_sparse(G, poses0, solver=solver, **TIGHT)
     assert bool(sol.converged)
+    if solver == "gn":
+        np.testing.assert_array_equal(np.asarray(sol.poses[g.num_poses :]), 0.0)  # held
+        sol = eqx.tree_at(lambda s: s.poses, sol, sol.poses[: g.num_poses])
     assert float(sol.initial_error) > 10 * F_gt  # a real solve, not a start at the optimum
-    if solver == "lm":  # one dense compile is enough: both solvers reach the same optimum
-        dense = graph.solve(G, poses0, rtol=1e-12, atol=1e-12)
-        assert bool(dense.converged)
-        np.testing.assert_allclose(np.asarray(sol.poses), np.asarray(dense.poses), atol=1e-8)
+    # (the dense solve's agreement with gtsam on a loop graph is test_graph.py's
+    # test_solve_reaches_gtsam_lm_optimum; both meeting gtsam's poses to 1e-8 is the agreement,
+    # so this file compiles no dense optimistix solve of its own)
     np.testing.assert_allclose(np.asarray(sol.poses), poses_gt, atol=1e-8)
     assert float(sol.final_error) == pytest.approx(F_gt, rel=1e-10)
 
@@ -244,40 +271,21 @@ def test_gn_on_singular_system_reports_singular_and_lm_copes(loop):
     np.testing.assert_allclose(np.asarray(lm.poses[g.num_poses]), [5.0, 5.0, 0.3], atol=1e-12)
 
 
-def test_pcg_and_direct_give_the_same_optimum(datasets):
-    G, poses0 = _load(datasets, "intel.g2o")
-    direct = graph.solve_sparse(G, poses0, rtol=1e-10, atol=1e-10)
-    pcg = graph.solve_sparse(G, poses0, linear="pcg", rtol=1e-10, atol=1e-10)
+def test_pcg_and_direct_give_the_same_optimum(datasets, lm_solved):
+    # the direct solve is the reference test's (same default tolerances, solved once)
+    G, poses0, direct = lm_solved(datasets, "intel.g2o")
+    pcg = graph.solve_sparse(G, poses0, linear="pcg")
     assert bool(direct.converged) and bool(pcg.converged)
     assert float(pcg.final_error) == pytest.approx(float(direct.final_error), rel=1e-9)
-    assert float(direct.final_error) <= REFERENCE["intel.g2o"][0] * (1 + 1e-6)
+    _check_reaches(pcg, *REFERENCE["intel.g2o"])
     d = np.asarray(pcg.poses) - np.asarray(direct.poses)
     d[:, 2] = wrap_angle_np(d[:, 2])
     np.testing.assert_allclose(d, 0.0, atol=1e-6)
 
 
-# INTEL and MITb from the file start (reference: gtsam GN throws; LM makes no progress on INTEL
-# and stops at a local minimum 385.1224 on MITb). What solve_sparse does: INTEL — LM lowers F
-# from 3.35e6 to ~9e4 in 100 steps and stops with nonlinear_max_steps_reached; MITb — LM reaches
-# the local minimum F ≈ 385.12 (best known 262.66) and reports success (it is a minimum). GN
-# reports its failure (singular / divergence) without NaN. A LAGO start fixes both.
-HARD = {"input_INTEL_g2o.g2o": 107.91906, "input_MITb_g2o.g2o": 262.66397}
-
-
-@pytest.mark.slow  # four compiles of their own
-@pytest.mark.parametrize("name", sorted(HARD))
-def test_hard_files_from_file_start_report_status_without_nan(name, datasets):
-    G, poses0 = _load(datasets, name)
-    for solver in ("lm", "gn"):
-        sol = graph.solve_sparse(G, poses0, solver=solver)
-        assert bool(jnp.all(jnp.isfinite(sol.poses)))
-        F = float(sol.final_error)
-        assert math.isfinite(F) and F <= float(sol.initial_error)
-        assert F >= HARD[name] * (1 - 1e-6)  # never below the best known optimum
-        assert bool(sol.converged) == (int(sol.status) == SUCCESS)
-        assert int(sol.status) in (SUCCESS, MAX_STEPS, DIVERGED, SINGULAR)
-        if name == "input_MITb_g2o.g2o" and solver == "lm":
-            assert bool(sol.converged) and F == pytest.approx(385.12, rel=1e-4)  # local minimum
+# INTEL and MITb from the file start (solve_sparse with LM and GN, status without NaN): in
+# tests/test_graph_init.py, beside the LM solves of the same graphs from LAGO, so each graph's LM
+# solve compiles once.
 
 
 def test_float32_solve_without_x64():

@@ -114,7 +114,9 @@ def test_spec_from_poses_and_check_extent():
 
 def test_single_beam_three_zones_axis_aligned():
     spec = _spec(rows=40, cols=60)
-    params = grid.MappingParams(usable_range=2.5)
+    # usable_range as in the oblique test (static: the compiled one-beam update is shared); both
+    # beams here end well inside it
+    params = grid.MappingParams(usable_range=3.0)
     # along +x from (0.05, 0.55): robot in cell (5, 0); hit at x = 1.28, cell (5, 12)
     g = _one_beam(spec, [0.05, 0.55, 0.0], 1.23, 0.0, params)
     expected = np.zeros(spec.shape)
@@ -313,20 +315,26 @@ def _brute_edt(occ, res, cap):
     return np.minimum(np.sqrt(d2.min(-1)) * res, cap)
 
 
+# module level: compiled once for all four densities (one shape), not once per parametrization
+_edt = jax.jit(lambda o: grid.distance_transform(o, resolution=0.05, max_distance=0.6))
+_edt_stack = jax.jit(
+    jax.vmap(lambda o: grid.distance_transform(o, resolution=0.05, max_distance=0.6))
+)
+
+
 @pytest.mark.parametrize("density", [0.0, 0.003, 0.02, 0.3])
 def test_distance_transform_equals_brute_force(density):
     rng = np.random.default_rng(int(density * 1000))
-    edt = jax.jit(lambda o: grid.distance_transform(o, resolution=0.05, max_distance=0.6))
     for _ in range(3):
         occ = rng.random((23, 31)) < density
-        D = np.asarray(edt(jnp.asarray(occ)))
+        D = np.asarray(_edt(jnp.asarray(occ)))
         np.testing.assert_allclose(D, _brute_edt(occ, 0.05, 0.6), atol=1e-12)
         if occ.any():
             ref = np.minimum(distance_transform_edt(~occ) * 0.05, 0.6)
             np.testing.assert_allclose(D, ref, atol=1e-12)
     # vmap over a stack of grids
     occs = rng.random((3, 23, 31)) < 0.01
-    Ds = jax.vmap(lambda o: grid.distance_transform(o, resolution=0.05, max_distance=0.6))(occs)
+    Ds = _edt_stack(jnp.asarray(occs))
     for o, Dv in zip(occs, Ds):
         np.testing.assert_allclose(np.asarray(Dv), _brute_edt(o, 0.05, 0.6), atol=1e-12)
     with pytest.raises(ValueError, match="boolean"):

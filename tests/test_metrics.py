@@ -378,11 +378,12 @@ def test_nees_of_gaussian_samples_averages_to_dim(getkey):
     x_hat = jnp.array([0.5, -1.0, 0.1])
     x_true = x_hat[None, :] + e  # the heading error stays well inside (-π, π), checked next
     assert float(jnp.max(jnp.abs(e[:, 2]))) < np.pi - 0.2
-    v = jax.jit(jax.vmap(metrics.nees, in_axes=(0, None, None)))(x_true, x_hat, P)
+    batched_nees = jax.jit(jax.vmap(metrics.nees, in_axes=(0, None, None)))  # compiled once
+    v = batched_nees(x_true, x_hat, P)
     assert abs(float(jnp.mean(v)) - d) < 5 * np.sqrt(2 * d / M)
     # A covariance twice too small doubles the average: clearly outside the χ² interval.
     ci = metrics.chi2_interval(M, d)
-    v_over = jax.jit(jax.vmap(metrics.nees, in_axes=(0, None, None)))(x_true, x_hat, 0.5 * P)
+    v_over = batched_nees(x_true, x_hat, 0.5 * P)
     assert float(ci.lower) <= float(jnp.mean(v)) <= float(ci.upper)
     assert float(jnp.mean(v_over)) > float(ci.upper)
 
@@ -414,19 +415,19 @@ def test_chi2_ppf_against_scipy_grid():
         [1e-8, 1e-4, 0.005, 0.025, 0.05, 0.25, 0.5, 0.75, 0.95, 0.975, 0.995, 1 - 1e-4, 1 - 1e-8]
     )
     D, Pg = np.meshgrid(dof, ps)
-    out = np.asarray(jax.jit(metrics.chi2_ppf)(Pg, D))
+    # jitted for every call: eager chi2_ppf dispatches (and compiles) op by op, ~3x the cost
+    ppf = jax.jit(metrics.chi2_ppf)
+    out = np.asarray(ppf(Pg, D))
     ref = scipy.stats.chi2.ppf(Pg, D)
     np.testing.assert_allclose(out, ref, rtol=1e-9)
     # float32 stays float32 and is accurate to its precision.
     # (1 − 1e-8 rounds to 1 in float32, so that row is left out.)
-    out32 = metrics.chi2_ppf(jnp.asarray(Pg[:-1], jnp.float32), jnp.asarray(D[:-1], jnp.float32))
+    out32 = ppf(jnp.asarray(Pg[:-1], jnp.float32), jnp.asarray(D[:-1], jnp.float32))
     assert out32.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(out32), ref[:-1], rtol=2e-4)
     # Edge values.
     np.testing.assert_array_equal(
-        np.asarray(
-            metrics.chi2_ppf(jnp.array([0.0, 1.0, -0.1, 0.5]), jnp.array([2.0, 2.0, 2.0, 0.0]))
-        ),
+        np.asarray(ppf(jnp.array([0.0, 1.0, -0.1, 0.5]), jnp.array([2.0, 2.0, 2.0, 0.0]))),
         [0.0, np.inf, np.nan, np.nan],
     )
 

@@ -6,6 +6,7 @@ closed forms (Thrun et al., Tables 5.3 and 7.3), finite differences, NumPy linea
 
 import contextlib
 import dataclasses
+import functools
 import math
 import re
 from collections.abc import Callable
@@ -429,8 +430,10 @@ def _finite(tree):
     return all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree_util.tree_leaves(tree))
 
 
+@functools.cache
 def _derivatives(f, nargs):
-    """One jitted function giving value, jacfwd, jacrev and the Hessian (one compile)."""
+    """One jitted function giving value, jacfwd, jacrev and the Hessian (one compile per dtype;
+    cached, so the contract test and the zero-range / float32 tests share range_bearing's)."""
     argnums = tuple(range(nargs))
 
     def all_(*args):
@@ -474,17 +477,51 @@ _MATRIX_ENTRIES = {
 }
 
 
+# The four observation models take the same (x, p) at the same points: checked together below.
+_OBS_ENTRIES = {"range_bearing", "range_only", "bearing_only", "relative_position"}
+
+
 @pytest.mark.parametrize(
-    "entry",
-    # The matrix helpers' second-order checks compile Cholesky/triangular-solve rules (~5 s each).
-    [pytest.param(e, marks=pytest.mark.slow) if e.name in _MATRIX_ENTRIES else e for e in REGISTRY],
-    ids=repr,
+    "entry", [e for e in REGISTRY if e.name not in _MATRIX_ENTRIES | _OBS_ENTRIES], ids=repr
 )
 def test_contract_check_grads(entry, getkey):
     """Second-order fwd and rev derivatives match finite differences (off the ±π cut)."""
     f = jax.jit(entry.fn)  # compiles each derivative once instead of op-by-op dispatch
     for args in _points(entry, getkey(), on_cut=False):
         check_grads(f, args, order=2, modes=("fwd", "rev"))
+
+
+def test_contract_check_grads_observations(getkey):
+    """check_grads for the four observation models as one tuple-valued function of (x, p): every
+    output leaf is compared with finite differences separately (one compile instead of four)."""
+    entries = [e for e in REGISTRY if e.name in _OBS_ENTRIES]
+    assert len(entries) == len(_OBS_ENTRIES)
+    assert all(e.make is _obs_make for e in entries)
+    f = jax.jit(lambda x, p: tuple(e.fn(x, p) for e in entries))
+    for args in _points(entries[0], getkey(), on_cut=False):  # 2 random + heading at ±π
+        check_grads(f, args, order=2, modes=("fwd", "rev"))
+
+
+@pytest.mark.slow
+def test_contract_check_grads_matrix_helpers(getkey):
+    """The same check for the six matrix helpers, as one function of (SPD matrix, Cholesky
+    factor) returning all six outputs: check_grads compares every output leaf against finite
+    differences on its own, so this proves what six separate checks do, but the second-order
+    Cholesky/triangular-solve rules compile once (~16 s) instead of six times (~11 s each)."""
+    entries = [e for e in REGISTRY if e.name in _MATRIX_ENTRIES]
+    assert len(entries) == len(_MATRIX_ENTRIES) and all(not e.singular for e in entries)
+    spd = [e for e in entries if e.make is _spd_make]
+    chol = [e for e in entries if e.make is _chol_make]
+    assert len(spd) + len(chol) == len(entries)
+
+    @jax.jit
+    def all_helpers(m, L):
+        return tuple(e.fn(m) for e in spd) + tuple(e.fn(L) for e in chol)
+
+    for i in range(2):  # the same two random points as _points gives each entry
+        key = jr.fold_in(getkey(), i)
+        m, L = _spd_make(key)[0], _chol_make(jr.fold_in(key, 1))[0]
+        check_grads(all_helpers, (m, L), order=2, modes=("fwd", "rev"))
 
 
 # ----------------------------------------------------------------------------- velocity noise
@@ -589,7 +626,8 @@ def _noise_bundle(cov, q):
     )
 
 
-@pytest.mark.parametrize("n", [1, 3, 5])
+# n = 1 (scalar edge case) and n = 3 (the pose size, shared with test_float32's compile)
+@pytest.mark.parametrize("n", [1, 3])
 def test_noise_round_trips_and_oracles(n, getkey):
     cov = _spd(getkey(), n, cond=100.0)
     q, _ = jnp.linalg.qr(jr.normal(getkey(), (n, n)))

@@ -96,9 +96,9 @@ SHARDED = textwrap.dedent(
     import jax.random as jr, numpy as np
     from jaxslam import filters, montecarlo as mc, sim
     assert len(jax.devices()) == 2, jax.devices()
-    cfg = dataclasses.replace(sim.default_landmark_config(), num_steps=20)
+    cfg = dataclasses.replace(sim.default_landmark_config(), num_steps=6)
     f = lambda k: mc.localization_run(cfg, k)
-    keys = jr.split(jr.key(5), 9)
+    keys = jr.split(jr.key(5), 5)  # 2 devices x chunks of 2: padded to 8, padding dropped
     one = mc.run_batch(f, keys, num_devices=1)
     two = mc.run_batch(f, keys, chunk_size=2)
     np.savez(sys.argv[1], one=np.asarray(one.nees), two=np.asarray(two.nees),
@@ -117,7 +117,7 @@ def test_sharded_over_two_cpu_devices_equals_unsharded(tmp_path):
                        text=True, timeout=600)  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
     r = np.load(out)
-    assert r["one"].shape == (9, 20)
+    assert r["one"].shape == (5, 6)
     # equal up to floating-point reassociation between the two compiled programs
     np.testing.assert_allclose(r["two"], r["one"], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(r["rmse2"], r["rmse1"], rtol=1e-9)
@@ -196,16 +196,23 @@ def test_ekfslam_runs_consistent_and_failures_flagged(slam_nn_batch):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("estimator", ["localization", "ekfslam"])
-def test_cli_montecarlo_float32(tmp_path, estimator):
+def test_cli_montecarlo_float32(tmp_path, estimator, capsys):
+    """The CLI's main() in-process (the console entry point itself is tested by test_cli): its
+    --float32 switches jax_enable_x64 off process-wide, so restore it (and the suite's strict
+    promotion rules, which a user's process does not have) whatever happens."""
+    from jaxslam.cli import main
+
     extra = ["--association", "nn"] if estimator == "ekfslam" else []
-    p = subprocess.run(
-        [sys.executable, "-m", "jaxslam", "montecarlo", "--estimator", estimator, *extra,
-         "--runs", "16", "--steps", "15", "--chunk", "8", "--float32",
-         "--out", str(tmp_path / "mc"), "--json"],
-        capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert p.returncode == 0, p.stderr[-3000:]
-    res = json.loads(p.stdout.strip().splitlines()[-1])
+    argv = ["montecarlo", "--estimator", estimator, *extra, "--runs", "16", "--steps", "15",
+            "--chunk", "8", "--float32", "--out", str(tmp_path / "mc"), "--json"]  # fmt: skip
+    try:
+        with jax.numpy_dtype_promotion("standard"), jax.numpy_rank_promotion("allow"):
+            rc = main(argv)
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    out = capsys.readouterr()
+    assert rc == 0, out.err[-3000:]
+    res = json.loads(out.out.strip().splitlines()[-1])
     for key in ("runs", "steps", "seconds", "compile_seconds", "run_steps_per_second",
                 "nees_mean", "nees_in_band_fraction", "failures"):  # fmt: skip
         assert key in res

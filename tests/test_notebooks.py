@@ -10,6 +10,8 @@ import pytest
 NOTEBOOKS = sorted(
     (pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("[0-9][0-9]*_*.py")
 )
+# notebooks whose smoke run is dominated by running, not compiling (-O0 made them slower)
+RUNTIME_BOUND = {"05_grid_fastslam", "08a_toolbox_planning"}
 
 
 def test_there_are_notebooks():
@@ -20,6 +22,11 @@ def test_there_are_notebooks():
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs_in_smoke_mode(path, tmp_path):
     env = dict(os.environ, JAXSLAM_SMOKE="1", JAXSLAM_NOTEBOOK_OUT=str(tmp_path), MPLBACKEND="Agg")
+    if path.stem not in RUNTIME_BOUND:
+        # at smoke sizes XLA compilation is most of a notebook's cost: compile with LLVM at -O0
+        # (same programs and asserts; only the generated machine code is less optimised)
+        flags = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flags).strip()
     p = subprocess.run(
         [sys.executable, str(path)],
         cwd=tmp_path,

@@ -166,9 +166,11 @@ def test_negative_noisy_range_is_no_return():
     x = jnp.array([0.5, 0.2, 0.0])
     R = jnp.diag(jnp.array([0.01, 1e-4]))
     keys = jr.split(jr.key(4), 400)
-    obs = jax.vmap(
-        lambda k: sim.observe_landmarks(
-            x, lms, key=k, R=R, max_range=10.0, fov=2 * np.pi, max_obs=2
+    obs = jax.jit(  # jitted: an eager vmap dispatches (and compiles) op by op
+        jax.vmap(
+            lambda k: sim.observe_landmarks(
+                x, lms, key=k, R=R, max_range=10.0, fov=2 * np.pi, max_obs=2
+            )
         )
     )(keys)
     near = np.asarray(obs.valid[:, 0])
@@ -187,6 +189,7 @@ def _visible_oracle(pose, lms, max_range, fov):
 
 def test_masks_order_and_padding(batch):
     _, runs = batch
+    runs = jax.tree_util.tree_map(np.asarray, runs)  # host copies: no per-index device dispatch
     c = SMALL
     lms = np.asarray(c.landmarks)
     checked_some = False

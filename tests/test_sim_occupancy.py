@@ -77,27 +77,24 @@ def test_square_room_from_centre():
     g = sim.rasterize_walls(
         walls, resolution=res, origin=jnp.array([-2.51, -2.51]), shape=(101, 101)
     )
-    rg = np.asarray(
-        jax.jit(
-            lambda p: sim.raycast_grid(
-                p,
-                g,
-                resolution=res,
-                origin=jnp.array([-2.51, -2.51]),
-                n_beams=9,
-                fov=2 * np.pi,
-                max_range=10.0,
-            )
-        )(jnp.array([0.0, 0.0, 0.0]))
+    # one compiled ray cast (the grid is an argument), reused for the empty grid below
+    cast = jax.jit(
+        lambda p, grid: sim.raycast_grid(
+            p,
+            grid,
+            resolution=res,
+            origin=jnp.array([-2.51, -2.51]),
+            n_beams=9,
+            fov=2 * np.pi,
+            max_range=10.0,
+        )
     )
+    rg = np.asarray(cast(jnp.array([0.0, 0.0, 0.0]), g))
     assert np.all(rg <= expect + 0.5 * res + 1e-9)  # first sample inside the wall's cell
     assert np.all(rg >= expect - np.sqrt(2) * res - 1e-9)  # wall cells reach at most a cell inward
-    # and max_range when the grid holds nothing
-    empty = jnp.zeros((10, 10), bool)
-    re = sim.raycast_grid(
-        jnp.zeros(3), empty, resolution=0.1, origin=jnp.zeros(2), n_beams=3, fov=1.0, max_range=2.0
-    )
-    np.testing.assert_array_equal(np.asarray(re), 2.0)
+    # and max_range when the grid holds nothing (same shapes: no second compilation)
+    re = cast(jnp.array([0.3, -0.2, 1.0]), jnp.zeros_like(g))
+    np.testing.assert_array_equal(np.asarray(re), 10.0)
 
 
 def test_raycast_segments_vmap_and_float32():
