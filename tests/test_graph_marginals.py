@@ -129,7 +129,7 @@ def test_sparse_marginals_factorise_once(problem, monkeypatch):
 
     monkeypatch.setattr(_sparse._HostDirect, "factor", counting)
     got = jax.block_until_ready(graph.marginals(G, poses, IDX))
-    assert len(calls) == 3 * len(IDX) and sum(calls) <= 1
+    assert len(calls) == 1 and sum(calls) <= 1  # one host factor call for all 3m columns
     want, _ = _dense_oracle(G, np.asarray(poses))
     np.testing.assert_allclose(got, want[IDX], rtol=1e-8, atol=1e-14)
 

@@ -615,24 +615,31 @@ class _HostDirect:
         return lu, data
 
     def solve(self, diag, off, b):
-        diag = np.asarray(diag)
-        off = np.asarray(off)
-        b = np.asarray(b)
-        lu, data = self.factor(diag, off)
-        bf = b.reshape(-1).astype(np.float64)
+        x, rn, ok = self.solve_many(diag, off, np.asarray(b)[None])
+        return x[0], float(rn[0]), bool(ok[0])
+
+    def solve_many(self, diag, off, bs):
+        """Solve ``H x_k = b_k`` for a stack ``bs`` (K, ...) of right-hand sides with one
+        factorisation of ``H``; returns ``(x (K, ...), residual norms (K,), ok (K,))``."""
+        bs = np.asarray(bs)
+        K = bs.shape[0]
+        lu, data = self.factor(np.asarray(diag), np.asarray(off))
         if lu is None:
-            return np.zeros_like(b), np.inf, False
-        y = lu.solve(bf[self.q])
-        x = np.empty_like(y)
-        x[self.q] = y
+            return np.zeros_like(bs), np.full(K, np.inf), np.zeros(K, bool)
         A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
-        res = A @ y - bf[self.q]
-        rn = float(np.linalg.norm(res))
-        # normwise backward error |Ax - b| / (|A| |x| + |b|)
         anorm = float(abs(A).sum(axis=0).max()) if A.nnz else 0.0
-        denom = anorm * float(np.linalg.norm(x, 1)) + float(np.linalg.norm(bf, 1))
-        ok = bool(np.all(np.isfinite(x)) and rn <= 1e-8 * max(denom, np.finfo(float).tiny))
-        return x.reshape(b.shape).astype(b.dtype), rn, ok
+        xs, rns, oks = np.empty_like(bs), np.empty(K), np.empty(K, bool)
+        for k in range(K):
+            bf = bs[k].reshape(-1).astype(np.float64)
+            y = lu.solve(bf[self.q])
+            x = np.empty_like(y)
+            x[self.q] = y
+            rn = float(np.linalg.norm(A @ y - bf[self.q]))
+            # normwise backward error |Ax - b| / (|A| |x| + |b|)
+            denom = anorm * float(np.linalg.norm(x, 1)) + float(np.linalg.norm(bf, 1))
+            oks[k] = bool(np.all(np.isfinite(x)) and rn <= 1e-8 * max(denom, np.finfo(float).tiny))
+            xs[k], rns[k] = x.reshape(bs.shape[1:]), rn
+        return xs, rns, oks
 
 
 def solve_direct(
@@ -699,10 +706,7 @@ def solve_direct(
             # one matrix, many right-hand sides (e.g. the block columns of marginals): one
             # factorisation (the host solver keeps its last factor), one pair of triangular
             # solves per right-hand side
-            outs = [host.solve(D[0], O[0], R[k]) for k in range(B)]
-            x = np.stack([np.asarray(o[0]) for o in outs])
-            rn = np.asarray([o[1] for o in outs])
-            ok = np.asarray([o[2] for o in outs])
+            x, rn, ok = host.solve_many(D[0], O[0], R)
         elif B == 1:
             x, rn, ok = host.solve(D[0], O[0], R[0])
             x, rn, ok = np.asarray(x)[None], np.asarray([rn]), np.asarray([ok])
