@@ -15,7 +15,10 @@ from jaxtyping import TypeCheckError
 from jaxslam import grid, localization as loc, sim
 
 RES = 0.1
-PAD = 0.5
+# the walls lie on integer coordinates: with half a cell more padding they run through cell
+# centres (one cell thick, z* within ±RES/2) instead of along cell boundaries, where the raster
+# marks both sides (two cells thick, z* short by up to one cell)
+PAD = 0.55
 SPEC = grid.GridSpec(
     origin=jnp.asarray([-PAD, -PAD]),
     resolution=RES,

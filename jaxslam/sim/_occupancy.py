@@ -100,7 +100,8 @@ def rasterize_walls(
     oy + (row+1) r]`` (``r = resolution``, ``(ox, oy) = origin``, the lower-left corner of cell
     ``[0, 0]``; rows go up in ``y``, columns in ``x``, as ROS map_server before its top-row-first
     image flip). A cell is occupied exactly when some segment meets it (slab test, vectorised over
-    cells and segments), so a wall lying on a cell boundary marks the cells on both sides.
+    cells and segments), so a wall lying on a cell boundary marks the cells on both sides (the
+    boxes are widened by a few ulps of the grid's extent, so this holds whatever the rounding).
 
     Args:
         walls: segments ``[[x0, y0], [x1, y1]]`` in metres.
@@ -131,6 +132,11 @@ def rasterize_walls(
     hi_x = (origin[0] + (cols + 1.0) * r)[None, :]
     lo_y = (origin[1] + rows * r)[:, None]
     hi_y = (origin[1] + (rows + 1.0) * r)[:, None]
+    # widen every box by a few ulps of the grid's extent: a wall on a cell boundary then marks the
+    # cells on both sides whatever the rounding of ``origin + col r`` (FMA contraction and the like
+    # differ between compilers and optimisation levels), so the raster never depends on them
+    tol = 64.0 * jnp.finfo(dtype).eps * (jnp.max(jnp.abs(origin)) + max(h, w) * jnp.abs(r))
+    lo_x, hi_x, lo_y, hi_y = lo_x - tol, hi_x + tol, lo_y - tol, hi_y + tol
     lo_x, hi_x = jnp.broadcast_to(lo_x, (h, w)), jnp.broadcast_to(hi_x, (h, w))
     lo_y, hi_y = jnp.broadcast_to(lo_y, (h, w)), jnp.broadcast_to(hi_y, (h, w))
     hits = jax.vmap(lambda s: _segment_hits_boxes(s, lo_x, lo_y, hi_x, hi_y))(walls)
