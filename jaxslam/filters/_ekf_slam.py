@@ -512,6 +512,9 @@ def run_ekf_slam(
         )
     gate = metrics.chi2_ppf(jnp.asarray(gate_prob, dtype), jnp.asarray(2.0, dtype))
     new_thr = metrics.chi2_ppf(jnp.asarray(new_prob, dtype), jnp.asarray(2.0, dtype))
+    if association == "jcbb":  # joint gates χ²_{2k}(gate_prob), k = 1..Kobs: once, not per step
+        dims = 2.0 * jnp.arange(1, Kobs + 1, dtype=dtype)
+        thresholds = metrics.chi2_ppf(jnp.full((Kobs,), gate_prob, dtype), dims)
 
     if association == "known":
         meas = lambda s, xs: _known_measurement(s, xs, R)
@@ -524,8 +527,6 @@ def run_ekf_slam(
         if association == "jcbb":
             z_use = jnp.where(vt[:, None], zt, jnp.array([1.0, 0.0], dtype))
             d2, nu, Hx, Hm = jax.vmap(lambda zk: _mahalanobis_all(s, zk, R))(z_use)
-            dims = 2.0 * jnp.arange(1, Kobs + 1, dtype=dtype)
-            thresholds = metrics.chi2_ppf(jnp.full((Kobs,), gate_prob, dtype), dims)
             assign = _jcbb_callback(
                 d2,
                 nu,

@@ -2,13 +2,13 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.special import gammainc, gammaincc, gammaln, ndtri
 from jaxtyping import Array, ArrayLike, Float
 
 _MAX_ITERATIONS = 200
 
 
-@jax.jit
 def chi2_ppf(
     p: Float[ArrayLike, "*batch"], dof: Float[ArrayLike, "*batch"]
 ) -> Float[Array, "*batch"]:
@@ -31,8 +31,31 @@ def chi2_ppf(
 
     The result has the floating dtype of the inputs (the default float for integer inputs).
 
-    Static arguments: none (``p`` and ``dof`` broadcast elementwise).
+    Static arguments: none (``p`` and ``dof`` broadcast elementwise). When ``dof`` is a concrete
+    (not traced) value equal to 2 everywhere — the range-bearing gates — the closed form
+    ``−2 log(1 − p)`` is used instead of the iteration (same values to rounding, and no
+    ``while_loop`` for XLA to compile).
     """
+    if not isinstance(dof, jax.core.Tracer):
+        d = np.asarray(dof)
+        if d.size and np.all(d == 2):
+            return _chi2_ppf_dof2(p, dof)
+    return _chi2_ppf_iterative(p, dof)
+
+
+def _chi2_ppf_dof2(p, dof) -> Array:
+    """χ²₂ quantile in closed form: ``P(X ≤ x) = 1 − e^{−x/2}`` gives ``x = −2 log(1 − p)``."""
+    p = jnp.asarray(p)
+    dtype = jnp.promote_types(p.dtype, jnp.asarray(dof).dtype)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        dtype = jnp.result_type(float)
+    p, _ = jnp.broadcast_arrays(p.astype(dtype), jnp.asarray(dof, dtype))
+    x = -2.0 * jnp.log1p(-jnp.clip(p, 0.0, 1.0))
+    return jnp.where((p >= 0) & (p <= 1), x, jnp.asarray(jnp.nan, dtype))
+
+
+@jax.jit
+def _chi2_ppf_iterative(p, dof) -> Array:
     p = jnp.asarray(p)
     dof = jnp.asarray(dof)
     dtype = jnp.promote_types(p.dtype, dof.dtype)
