@@ -3,13 +3,37 @@
 import os
 import pathlib
 
-import jax
-import jax.random as jr
-import pytest
+# Test programs are small: XLA compilation, not running, is most of the suite's cost. Compile with
+# JAX's "disable most optimizations" switch (LLVM at -O0, no expensive passes: the same programs,
+# only less optimised machine code). The environment variable reaches the subprocesses
+# (notebooks, the sharding test); a value already set is kept (JAX_DISABLE_MOST_OPTIMIZATIONS=0
+# pytest runs the suite as users compile it). Tests whose cost is running, not compiling, are
+# marked ``runtime_bound`` and compile fully optimised (the fixture below; notebooks: see
+# test_notebooks.py).
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+import jax  # noqa: E402
+import jax.random as jr  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+
+
+@pytest.fixture(autouse=True)
+def _full_optimisation_for_runtime_bound_tests(request):
+    """``@pytest.mark.runtime_bound`` tests compile with XLA's optimisations on (what they compile
+    in module-scoped fixtures, before this runs, keeps the suite's setting)."""
+    if request.node.get_closest_marker("runtime_bound") is None:
+        yield
+        return
+    previous = jax.config.jax_disable_most_optimizations
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", previous)
 
 
 @pytest.fixture

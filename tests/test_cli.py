@@ -193,6 +193,7 @@ def test_ekfslam_rejects_a_broken_odometry_chain(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.runtime_bound
 def test_ekfslam_mrclam_landmark_map(datasets, tmp_path, capsys):
     """MRCLAM robot 1 with a priori noise: the reference NumPy EKF-SLAM reaches 0.094 m on the
     whole run (97890 steps). CI cost: a 20000-step prefix (``--max-steps``), in which all 15
@@ -264,6 +265,7 @@ def test_posegraph_rejects_3d_input(tmp_path, capsys):
     assert "a.g2o:1:" in err and "3D (SE(3))" in err
 
 
+@pytest.mark.runtime_bound
 def test_fastslam_on_a_prefix_of_the_intel_raw_log(datasets, tmp_path, capsys):
     log = datasets / "laser" / "intel-mrpt-raw.log.gz"
     out = tmp_path / "f"

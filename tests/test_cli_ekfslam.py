@@ -72,6 +72,7 @@ def test_bad_association_options_are_usage_errors(sim_run, tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.runtime_bound
 def test_mrclam_nis_with_the_a_priori_noise_is_conservative(datasets, tmp_path, capsys):
     """NIS on real data (MRCLAM robot 1, known ids, a prefix): with the documented a priori noise
     (σ_r 0.15 m, σ_b 0.07 rad) the NIS per update is well below its expectation 2 and fewer

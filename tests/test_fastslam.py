@@ -314,6 +314,7 @@ def test_bad_input_is_a_clear_error(laser_run):
 
 
 @pytest.mark.slow
+@pytest.mark.runtime_bound
 def test_intel_raw_prefix_against_gmapping(datasets):
     """First 200 scans of Intel raw (the robot drives from scan ~25), 6 particles at 10 cm, the
     CLI's GMapping-style configuration (kernel score, 0.5 m / 0.25 rad updates, matching in

@@ -60,6 +60,7 @@ def test_gradient_descent_loss_curve_decreases(runs12):
 
 
 @pytest.mark.slow
+@pytest.mark.runtime_bound
 def test_recovers_true_noise_within_10_percent():
     """Loss: NLL of the measurements (innovations). Data: 40 seeded runs x 150 steps of the
     default scenario (seed 0). Start: every σ 2.5x too large. Solver: optimistix BFGS."""

@@ -91,6 +91,7 @@ def test_gradient_through_the_solve_matches_finite_differences(small):
 
 
 @pytest.mark.slow
+@pytest.mark.runtime_bound
 def test_ratio_fit_through_the_solve_recovers_the_ratio():
     """Loss: mean squared position error of the solved poses over 128 seeded 33-pose graphs
     (seed 0); BFGS on log(σ_odometry/σ_loop) from 2.5x too large; gradients through the GN solve

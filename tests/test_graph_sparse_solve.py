@@ -271,6 +271,7 @@ def test_gn_on_singular_system_reports_singular_and_lm_copes(loop):
     np.testing.assert_allclose(np.asarray(lm.poses[g.num_poses]), [5.0, 5.0, 0.3], atol=1e-12)
 
 
+@pytest.mark.runtime_bound
 def test_pcg_and_direct_give_the_same_optimum(datasets, lm_solved):
     # the direct solve is the reference test's (same default tolerances, solved once)
     G, poses0, direct = lm_solved(datasets, "intel.g2o")

@@ -109,9 +109,8 @@ SHARDED = textwrap.dedent(
 
 @pytest.mark.slow
 def test_sharded_over_two_cpu_devices_equals_unsharded(tmp_path):
-    env = dict(
-        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu"
-    )
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     out = tmp_path / "res.npz"
     p = subprocess.run([sys.executable, "-c", SHARDED, str(out)], env=env, capture_output=True,
                        text=True, timeout=600)  # fmt: skip

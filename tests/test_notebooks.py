@@ -11,7 +11,7 @@ NOTEBOOKS = sorted(
     (pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("[0-9][0-9]*_*.py")
 )
 # notebooks whose smoke run is dominated by running, not compiling (-O0 made them slower)
-RUNTIME_BOUND = {"05_grid_fastslam", "08a_toolbox_planning"}
+RUNTIME_BOUND = {"04_pose_graphs", "05_grid_fastslam", "08a_toolbox_planning"}
 
 
 def test_there_are_notebooks():
@@ -22,11 +22,10 @@ def test_there_are_notebooks():
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs_in_smoke_mode(path, tmp_path):
     env = dict(os.environ, JAXSLAM_SMOKE="1", JAXSLAM_NOTEBOOK_OUT=str(tmp_path), MPLBACKEND="Agg")
-    if path.stem not in RUNTIME_BOUND:
-        # at smoke sizes XLA compilation is most of a notebook's cost: compile with LLVM at -O0
-        # (same programs and asserts; only the generated machine code is less optimised)
-        flags = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
-        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + flags).strip()
+    if path.stem in RUNTIME_BOUND:
+        # at smoke sizes compilation is most of a notebook's cost, and the suite compiles with
+        # most optimisations off (conftest.py, inherited here); these are run-time bound (measured)
+        env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "0"
     p = subprocess.run(
         [sys.executable, str(path)],
         cwd=tmp_path,

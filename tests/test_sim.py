@@ -272,7 +272,9 @@ def test_outliers():
 def test_determinism_vmap_and_hidden_ids(batch):
     keys, runs = batch
     # one unbatched run with hidden ids and the same key as batch row 1: every field but the ids
-    # equals the vmapped run (same key, same truth), the ids are all -1 and the truth is kept
+    # equals the vmapped run (same key, same truth; integer fields exactly, floats to a few ulps:
+    # vmapped and unbatched programs are compiled separately and may round differently), the ids
+    # are all -1 and the truth is kept
     hidden = dataclasses.replace(SMALL, known_ids=False)
     again = jax.jit(lambda k: sim.simulate(hidden, key=k))(keys[1])
     for name in (
@@ -286,9 +288,11 @@ def test_determinism_vmap_and_hidden_ids(batch):
         "poses",
         "num_visible",
     ):
-        np.testing.assert_array_equal(
-            np.asarray(getattr(again, name)), np.asarray(getattr(runs, name)[1])
-        )
+        a, b = np.asarray(getattr(again, name)), np.asarray(getattr(runs, name)[1])
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14, err_msg=name)
+        else:
+            np.testing.assert_array_equal(a, b, err_msg=name)
     assert np.all(np.asarray(again.ids) == -1)
     assert np.any(np.asarray(again.true_ids) >= 0)
     assert np.any(np.asarray(runs.ids[1]) >= 0)
