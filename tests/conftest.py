@@ -28,7 +28,7 @@ def _full_optimisation_for_runtime_bound_tests(request):
     if request.node.get_closest_marker("runtime_bound") is None:
         yield
         return
-    previous = jax.config.jax_disable_most_optimizations
+    previous = jax.config.values["jax_disable_most_optimizations"]
     jax.config.update("jax_disable_most_optimizations", False)
     try:
         yield
