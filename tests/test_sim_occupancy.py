@@ -131,6 +131,25 @@ def test_rasterize_axis_aligned_segment():
     np.testing.assert_array_equal(g, expect)
 
 
+def test_rasterize_wall_on_cell_boundaries_marks_both_sides():
+    """Walls on integer coordinates with 0.1 m cells lie on cell boundaries, where ``origin +
+    col r`` rounds either way (it differed with the XLA optimisation level): for several origins
+    the vertical wall x = 1 and the horizontal wall y = 1 each mark the two cells beside them,
+    over exactly the cells they span, and nothing else."""
+    walls = jnp.asarray([[[1.0, 0.2], [1.0, 0.8]], [[0.2, 1.0], [0.8, 1.0]]])
+    for ox, oy in [(-0.5, -0.5), (-0.3, -1.7), (-2.9, -0.1)]:
+        occ = np.asarray(
+            sim.rasterize_walls(walls, resolution=0.1, origin=jnp.asarray([ox, oy]), shape=(60, 60))
+        )
+        cx, cy = round((1.0 - ox) / 0.1), round((1.0 - oy) / 0.1)  # first cell right of / above
+        r0, r1 = round((0.2 - oy) / 0.1), round((0.8 - oy) / 0.1)  # cells the wall spans (closed)
+        c0, c1 = round((0.2 - ox) / 0.1), round((0.8 - ox) / 0.1)
+        expect = np.zeros_like(occ)
+        expect[r0 - 1 : r1 + 1, cx - 1 : cx + 1] = True
+        expect[cy - 1 : cy + 1, c0 - 1 : c1 + 1] = True
+        np.testing.assert_array_equal(occ, expect, err_msg=f"origin {(ox, oy)}")
+
+
 def test_rasterize_diagonal_matches_dense_sampling():
     seg = np.array([[0.13, 0.21], [1.87, 1.34]])
     res, origin = 0.1, np.array([0.0, 0.0])
