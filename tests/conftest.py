@@ -1,7 +1,9 @@
 """Shared test configuration: float64, strict promotion, a PRNG fixture, the dataset path."""
 
+import getpass
 import os
 import pathlib
+import tempfile
 
 # Test programs are small: XLA compilation, not running, is most of the suite's cost. Compile with
 # JAX's "disable most optimizations" switch (LLVM at -O0, no expensive passes: the same programs,
@@ -11,6 +13,31 @@ import pathlib
 # marked ``runtime_bound`` and compile fully optimised (the fixture below; notebooks: see
 # test_notebooks.py).
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+# XLA:CPU's MLIR fusion emitters (the default in this jaxlib) cost about twice the compile time
+# of its classic LLVM IR emitters on these small programs: measured on test_graph_implicit,
+# test_ekf and test_models together, 251 vs 142 CPU-seconds, and 63 vs 35 ms for one eager op.
+# The suite uses the classic emitters (an XLA_FLAGS value naming the option wins).
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+    ).strip()
+# JAX's persistent compilation cache, shared by the xdist workers and the subprocesses of one run
+# (and kept between runs on one machine): a program compiled twice (the same function and shapes
+# jitted again, e.g. by a fresh ``jax.jit`` of a lambda, a CLI ``main()`` call, a notebook) is
+# compiled once. Entries are keyed by the program, the compile options (the optimisation switch
+# above included) and the jax/jaxlib versions, so a hit is the same executable. Measured on a
+# cold cache (2 cores): the whole suite -4 % CPU time. Values set explicitly win
+# (``JAX_ENABLE_COMPILATION_CACHE=false pytest`` runs without it).
+try:
+    _user = getpass.getuser()
+except Exception:  # no login name (some containers)
+    _user = "user"
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR",
+    os.path.join(tempfile.gettempdir(), f"jaxslam-tests-xla-cache-{_user}"),
+)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import jax  # noqa: E402
 import jax.random as jr  # noqa: E402

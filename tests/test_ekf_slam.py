@@ -217,30 +217,30 @@ def short_run(runs):
 
 
 def test_padded_measurement_slots_are_noops(short_run):
+    """Two padded slots per step holding garbage change nothing: within one compiled program the
+    garbage's value never matters (bit for bit), and the result equals the unpadded run's to a
+    few ulps (the two shapes are separately compiled programs, which may round differently)."""
     res = run_known(short_run)
-    # append two padded slots holding garbage: same result, bit for bit
     T = short_run.z.shape[0]
     pad = lambda a, v: jnp.concatenate([a, jnp.full((T, 2, *a.shape[2:]), v, a.dtype)], axis=1)
-    padded = dataclasses.replace(
-        short_run,
-        z=pad(short_run.z, jnp.nan),
-        ids=pad(short_run.ids, 99),
-        valid=pad(short_run.valid, False),
-    )
-    res2 = filters.run_ekf_slam(
-        models.odometry_motion,
-        B0,
-        padded.odometry,
-        padded.odometry_cov,
-        padded.z,
-        padded.ids,
-        padded.valid,
-        padded.R,
-        max_landmarks=L_SLOTS,
-    )
-    np.testing.assert_array_equal(res2.final.mean, res.final.mean)
-    np.testing.assert_array_equal(res2.final.cov, res.final.cov)
-    np.testing.assert_array_equal(res2.log_likelihood, res.log_likelihood)
+
+    def padded(z_fill, id_fill):
+        return dataclasses.replace(
+            short_run,
+            z=pad(short_run.z, z_fill),
+            ids=pad(short_run.ids, id_fill),
+            valid=pad(short_run.valid, False),
+        )
+
+    res2 = run_known(padded(jnp.nan, 99))
+    res3 = run_known(padded(1e30, 0))  # the same program, other garbage
+    for a, b in ((res3.final.mean, res2.final.mean), (res3.final.cov, res2.final.cov),
+                 (res3.log_likelihood, res2.log_likelihood)):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(res2.final.mean, res.final.mean, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(res2.final.cov, res.final.cov, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(res2.log_likelihood, res.log_likelihood, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(res2.event[:, :-2], res.event)
     assert np.all(np.asarray(res2.event)[:, -2:] == filters._ekf_slam.PADDED)
 
 
