@@ -116,28 +116,23 @@ def test_out_must_be_a_directory(tmp_path, capsys):
 
 
 def test_console_entry_point_json_is_last_stdout_line(tmp_path):
-    """The installed entry point (as `python -m jaxslam`) keeps stdout parseable."""
+    """The installed entry point (as `python -m jaxslam`) keeps stdout parseable (with a command
+    that compiles nothing, so the subprocess pays only the import; progress bars on stderr are
+    checked in-process, e.g. tests/test_cli_fastslam.py)."""
+    good = tmp_path / "g.g2o"
+    good.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\n")
     env = dict(os.environ, JAX_PLATFORMS="cpu")
+    argv = ["inspect", str(good), "--out", str(tmp_path / "o"), "--json"]
     p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jaxslam",
-            "simulate",
-            "--out",
-            str(tmp_path / "s"),
-            "--steps",
-            "5",
-            "--json",
-        ],
+        [sys.executable, "-m", "jaxslam", *argv],
         capture_output=True,
         text=True,
         env=env,
         timeout=300,
     )
     assert p.returncode == 0, p.stderr
-    assert last_json(p.stdout)["odometry_edges"] == 5
-    assert "simulate:" in p.stderr
+    assert last_json(p.stdout)["odometry_edges"] == 1
+    assert (tmp_path / "o" / "summary.json").is_file()
     help_ = subprocess.run(
         [sys.executable, "-m", "jaxslam", "--help"], capture_output=True, text=True, timeout=120
     )
@@ -198,7 +193,12 @@ def test_ekfslam_mrclam_landmark_map(datasets, tmp_path, capsys):
     """MRCLAM robot 1 with a priori noise: the reference NumPy EKF-SLAM reaches 0.094 m on the
     whole run (97890 steps). CI cost: a 20000-step prefix (``--max-steps``), in which all 15
     landmarks are already mapped (a 10000-step prefix maps only 11); its SE(2)-aligned map RMSE
-    is 0.148 m (measured; the run is deterministic), inside the same 0.15 m bound."""
+    is 0.148 m (measured; the run is deterministic), inside the same 0.15 m bound.
+
+    NIS on real data, same run: with the documented a priori noise (σ_r 0.15 m, σ_b 0.07 rad)
+    the NIS per update is well below its expectation 2 and fewer steps than the nominal 95 % lie
+    in the χ² band: the noise is conservative (too large) and the innovations are not Gaussian.
+    This prefix: 0.67 per update, 64 % inside (1222 updates); the whole run: 0.74, 72 %."""
     rc = main(["ekfslam", str(datasets / "landmark" / "MRCLAM_Dataset1"), "--out", str(tmp_path),
                "--json", "--quiet", "--max-steps", "20000"])  # fmt: skip
     cap = capsys.readouterr()
@@ -206,6 +206,9 @@ def test_ekfslam_mrclam_landmark_map(datasets, tmp_path, capsys):
     res = last_json(cap.out)
     assert res["steps"] == 20000 and res["landmarks"] == 15
     assert res["landmark_rmse"] < 0.15
+    assert res["updates"] > 300
+    assert 0.3 < res["nis_mean"] < 1.2
+    assert 0.4 < res["nis_band_fraction"] < 0.9
     rows = (tmp_path / "trajectory.tum").read_text().splitlines()
     assert sum(1 for r in rows if not r.startswith("#")) == 20000
 
@@ -265,26 +268,4 @@ def test_posegraph_rejects_3d_input(tmp_path, capsys):
     assert "a.g2o:1:" in err and "3D (SE(3))" in err
 
 
-@pytest.mark.runtime_bound
-def test_fastslam_on_a_prefix_of_the_intel_raw_log(datasets, tmp_path, capsys):
-    log = datasets / "laser" / "intel-mrpt-raw.log.gz"
-    out = tmp_path / "f"
-    rc = main(["fastslam", str(log), "--out", str(out), "--particles", "4", "--resolution", "0.2",
-               "--max-range", "8", "--scans", "40", "--json"])  # fmt: skip
-    cap = capsys.readouterr()
-    assert rc == 0, cap.err
-    res = last_json(cap.out)
-    for key in ("scans", "particles", "seconds", "seconds_per_scan", "compile_seconds",
-                "resamples", "peak_memory_mb"):  # fmt: skip
-        assert key in res
-    assert res["scans"] == 40 and res["particles"] == 4
-    traj = io.read_tum(out / "trajectory.tum")
-    assert traj.pose.shape == (40, 3) and np.all(np.isfinite(traj.pose))
-    from jaxslam import grid
-
-    m = grid.read_map_server(out / "map.yaml")
-    assert m.resolution == pytest.approx(0.2)
-    occ = np.asarray(m.occupancy)
-    assert (occ == 100).sum() > 50 and (occ == 0).sum() > 500  # walls and free space were mapped
-    assert (out / "map.png").stat().st_size > 0
-    assert "fastslam" in cap.err  # progress on stderr
+# jaxslam fastslam on an Intel-raw prefix (keys, files, progress): tests/test_cli_fastslam.py

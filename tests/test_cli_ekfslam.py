@@ -71,18 +71,4 @@ def test_bad_association_options_are_usage_errors(sim_run, tmp_path, capsys):
     assert "--slots" in capsys.readouterr().err
 
 
-@pytest.mark.slow
-@pytest.mark.runtime_bound
-def test_mrclam_nis_with_the_a_priori_noise_is_conservative(datasets, tmp_path, capsys):
-    """NIS on real data (MRCLAM robot 1, known ids, a prefix): with the documented a priori noise
-    (σ_r 0.15 m, σ_b 0.07 rad) the NIS per update is well below its expectation 2 and fewer
-    steps than the nominal 95 % lie in the χ² band: the noise is conservative (too large) and the
-    innovations are not Gaussian. Whole run: NIS 0.74 per update, 72 % inside (the report)."""
-    rc = main(["ekfslam", str(datasets / "landmark" / "MRCLAM_Dataset1"), "--out", str(tmp_path),
-               "--json", "--quiet", "--max-steps", "10000"])  # fmt: skip
-    cap = capsys.readouterr()
-    assert rc == 0, cap.err
-    res = last_json(cap.out)
-    assert res["steps"] == 10000 and res["updates"] > 300
-    assert 0.3 < res["nis_mean"] < 1.2
-    assert 0.4 < res["nis_band_fraction"] < 0.9
+# MRCLAM robot 1 with the a priori noise (map RMSE, NIS): tests/test_cli.py, one shared run

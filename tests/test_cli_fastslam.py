@@ -14,8 +14,11 @@ def last_json(out: str) -> dict:
     return json.loads(lines[-1])
 
 
-@pytest.mark.slow  # ~40 s on the loaded 2-core CI machine (compile); tests/test_cli.py runs one
+@pytest.mark.slow  # ~40 s on the loaded 2-core CI machine (compile)
 def test_fastslam_gmapping_options_on_intel_prefix(datasets, tmp_path, capsys):
+    """The command on the first 50 scans of Intel raw with every GMapping-style option: the
+    ``--json`` keys, the files (PNG, map_server PGM + YAML, TUM), progress on stderr (the one
+    end-to-end CLI run of the command in the suite; the filter itself: tests/test_fastslam.py)."""
     log = datasets / "laser" / "intel-mrpt-raw.log.gz"
     out = tmp_path / "f"
     rc = main(["fastslam", str(log), "--out", str(out), "--particles", "3", "--resolution", "0.2",
@@ -40,7 +43,10 @@ def test_fastslam_gmapping_options_on_intel_prefix(datasets, tmp_path, capsys):
     np.testing.assert_allclose(m.origin[:2], [-12.0, -12.0], atol=1e-9)
     occ = np.asarray(m.occupancy)
     assert occ.shape == (160, 160)
-    assert (occ == 100).sum() > 30 and (occ == 0).sum() > 300
+    assert (occ == 100).sum() > 30 and (occ == 0).sum() > 300  # walls and free space mapped
+    assert m.resolution == pytest.approx(0.2)
+    assert (out / "map.png").stat().st_size > 0
+    assert "fastslam" in cap.err  # progress on stderr
 
 
 @pytest.mark.parametrize(
