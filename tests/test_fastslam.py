@@ -212,6 +212,24 @@ def test_resample_duplicates_heavy_particles_and_gathers_everything(getkey):
     assert int(out.num_resamples) == 1 and int(out.step_index) == 2
 
 
+def test_in_place_permutation_equals_gather(getkey):
+    """The in-place row permutation of resampling equals a gather for non-decreasing indices
+    (every multiplicity pattern of systematic resampling: few survivors, identity, shifts)."""
+    from jaxslam.fastslam._resample import _permute_rows
+
+    n = 9
+    rows = jnp.arange(n * 4, dtype=jnp.float64).reshape(n, 2, 2)
+    traj = -jnp.arange(n * 3, dtype=jnp.float64).reshape(n, 3)
+    f = jax.jit(_permute_rows)
+    cases = [np.arange(n), np.zeros(n, int), np.full(n, n - 1), np.repeat([0, 4, 8], 3)]
+    cases += [np.sort(np.asarray(jr.randint(getkey(), (n,), 0, n))) for _ in range(30)]
+    for idx in cases:
+        idx = jnp.asarray(idx, jnp.int32)
+        a, b = f((rows, traj), idx)
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(rows[idx]))
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(traj[idx]))
+
+
 def test_resample_is_noop_when_neff_at_least_half(getkey):
     n = 10
     ok = np.full(n, 0.1)

@@ -265,6 +265,49 @@ def test_vmap_over_particles_and_jit_match_loop(getkey):
         np.testing.assert_allclose(np.asarray(out[i]), np.asarray(ref), atol=1e-12)
 
 
+def _np_integrate(grid0, spec, pose, ranges, angles, params):
+    """Oracle of integrate_scan: per-beam updates of inverse_sensor_model summed with NumPy,
+    then clamped at the touched cells."""
+    g = np.array(grid0, dtype=float)
+    touched = np.zeros(g.shape, bool)
+    for r, a in zip(ranges, angles):
+        cells, delta = grid.inverse_sensor_model(spec, pose, r, a, params)
+        cells, delta = np.asarray(cells), np.asarray(delta)
+        ok = delta != 0
+        np.add.at(g, (cells[ok, 0], cells[ok, 1]), delta[ok])
+        touched[cells[ok, 0], cells[ok, 1]] = True
+    g[touched] = np.clip(g[touched], float(params.l_min), float(params.l_max))
+    return g
+
+
+def test_integrate_scans_many_maps_and_passes(getkey, monkeypatch):
+    """integrate_scans of several maps equals the per-beam oracle, also when the samples are
+    processed in many small passes (the pass size is patched down to 37 samples)."""
+    from jaxslam.grid import _mapping
+
+    spec = _spec(rows=30, cols=30)
+    params = grid.MappingParams(usable_range=2.0, max_range=2.4, l_min=-1.0, l_max=1.5)
+    angles = jnp.linspace(-np.pi, np.pi, 13, endpoint=False)
+    grids = jax.random.uniform(getkey(), (3, 30, 30), minval=-1.2, maxval=1.2)
+    poses = jnp.array([[1.5, 1.5, 0.3], [1.0, 2.0, 1.0], [2.2, 0.7, -2.0]])
+    ranges = jax.random.uniform(getkey(), (13,), minval=0.0, maxval=2.6)
+    ranges = ranges.at[2].set(jnp.nan).at[5].set(2.4)  # ignored beam, no-return beam
+    ref = [_np_integrate(grids[i], spec, poses[i], ranges, angles, params) for i in range(3)]
+    one_pass = grid.integrate_scans(grids, spec, poses, ranges, angles, params)
+    monkeypatch.setattr(_mapping, "_PASS_SAMPLES", 37)
+    total = int(np.sum(np.minimum(np.nan_to_num(np.asarray(ranges)), 2.0) // 0.05 + 2))
+    assert total > 8 * 37  # several passes
+    many = grid.integrate_scans(grids, spec, poses, ranges, angles, params)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(one_pass[i]), ref[i], atol=1e-12)
+        np.testing.assert_allclose(np.asarray(many[i]), ref[i], atol=1e-12)
+    assert np.sum(np.asarray(many) != np.asarray(grids)) > 100  # the scan changed the maps
+    with pytest.raises(ValueError, match=r"poses must have shape \(3, 3\)"):
+        grid.integrate_scans(grids, spec, poses[:2], ranges, angles, params)
+    with pytest.raises(ValueError, match="grids_logodds must have shape"):
+        grid.integrate_scans(grids[0], spec, poses, ranges, angles, params)
+
+
 def test_float32_matches_float64():
     cfg = sim.default_laser_config()
     run = _laser_run(cfg, key=jax.random.key(1))

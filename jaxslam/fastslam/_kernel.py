@@ -14,13 +14,14 @@ toward the sensor, ``c + f_b`` with ``f_b = -round(√2 u_b)`` (one of the 8 nei
   ``nullLikelihood`` ν = -0.5), used for the particle weights.
 
 Cost per evaluation: ``beams * (2k + 1)² * 2`` grid reads, no per-scan transform of the map.
-Cells off the grid read as unknown (log-odds 0).
+Cells off the grid read as unknown (log-odds 0): occupied only when ``occupied_threshold < 0``.
 """
 
 from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
@@ -75,39 +76,102 @@ def kernel_score(
         raise ValueError(
             f"ranges and angles must be 1D of equal length, got {r.shape} and {a.shape}"
         )
+    return _kernel_score(
+        g.reshape(-1),
+        jnp.zeros((), jnp.int32),
+        spec,
+        (pose[0], pose[1], jnp.cos(pose[2]), jnp.sin(pose[2])),
+        r,
+        jnp.cos(a),
+        jnp.sin(a),
+        kernel_size=kernel_size,
+        sigma=sigma,
+        likelihood_sigma=likelihood_sigma,
+        null_likelihood=null_likelihood,
+        occupied_threshold=occupied_threshold,
+    )
+
+
+def _kernel_score(
+    flat_g,
+    base,
+    spec,
+    pose_cs,
+    r,
+    ca,
+    sa,
+    *,
+    kernel_size,
+    sigma,
+    likelihood_sigma,
+    null_likelihood,
+    occupied_threshold,
+):
+    """:func:`kernel_score` on the grid stored at ``flat_g[base : base + rows * cols]`` (e.g. one
+    particle's map in the flattened ``(N * rows * cols,)`` maps of all particles), at the pose
+    ``pose_cs = (x, y, cos θ, sin θ)`` and with the beams' ``cos a_b``, ``sin a_b``.
+
+    The caller supplies ``cos θ`` and ``sin θ`` (the hill climber carries them), so no
+    trigonometry is left here."""
+    dtype = flat_g.dtype
     c = lambda x: jnp.asarray(x).astype(dtype)
     valid = jnp.isfinite(r) & (r >= 0)
     r = jnp.where(valid, r, jnp.zeros_like(r))
-    phi = pose[2] + a
-    u = jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)  # (B, 2) as (x, y)
-    e = pose[None, :2] + r[:, None] * u
-    # The endpoint's cell (row, col) = floor((e - origin) / r); clipped only far enough off the
-    # grid that the kernel cannot reach back into it (world_to_cell clips closer to the border).
     k = kernel_size
-    big = float(max(spec.shape) + 2 * k + 4)
-    f = jnp.floor((e[:, ::-1] - spec.origin[::-1].astype(dtype)[None, :]) / spec.resolution)
-    cell = jnp.clip(jnp.where(jnp.isfinite(f), f, -big), -big, big).astype(jnp.int32)
-    back = -jnp.round(math.sqrt(2.0) * u[:, ::-1]).astype(jnp.int32)  # (row, col) toward sensor
-    off = jnp.stack(
-        jnp.meshgrid(jnp.arange(-k, k + 1), jnp.arange(-k, k + 1), indexing="ij"), axis=-1
-    ).reshape(-1, 2)  # (K, 2)
-    cells = cell[:, None, :] + off[None, :, :].astype(jnp.int32)  # (B, K, 2)
-    fcells = cells + back[:, None, :]
     h, w = spec.shape
-    flat_g = g.reshape(-1)
+    res = spec.resolution
+    o = spec.origin.astype(dtype)
+    # Endpoints e_b = (x, y) + r_b u_b and directions u_b = R(θ) (cos a_b, sin a_b) as one
+    # small matrix product of v = (x - o_x, y - o_y, cos θ, sin θ) with a pose-independent
+    # (4, 4, B) matrix: its result is materialised once per pose (as elementwise arithmetic it
+    # would be fused into, and recomputed by, each of the kernel's 2 (2k + 1)² grid reads).
+    one, zer = jnp.ones_like(r), jnp.zeros_like(r)
+    inv = 1.0 / res
+    A = jnp.stack(
+        [
+            jnp.stack([one * inv, zer, r * ca * inv, -r * sa * inv]),  # (e_x - o_x) / r
+            jnp.stack([zer, one * inv, r * sa * inv, r * ca * inv]),  # (e_y - o_y) / r
+            jnp.stack([zer, zer, ca, -sa]),  # u_x
+            jnp.stack([zer, zer, sa, ca]),  # u_y
+        ]
+    )  # (4 outputs, 4 inputs, B)
+    x, y, ct, st = pose_cs
+    v = jnp.stack([x - o[0], y - o[1], ct, st]).astype(dtype)
+    out = jnp.einsum("i,oib->ob", v, A, precision=jax.lax.Precision.HIGHEST)
+    fx, fy, ux, uy = out[0], out[1], out[2], out[3]
+    # The endpoint's cell (row, col) = floor((e - origin) / r); clipped only far enough off the
+    # grid that the kernel cannot reach back into it.
+    big = float(max(spec.shape) + 2 * k + 4)
 
-    def read(cc):
-        inside = grid.in_bounds(spec, cc)
-        idx = jnp.where(inside, cc[..., 0] * w + cc[..., 1], 0)
-        return jnp.where(inside, flat_g[idx], jnp.zeros((), dtype))
+    def cell_of(f):
+        f = jnp.floor(f)
+        return jnp.clip(jnp.where(jnp.isfinite(f), f, -big), -big, big).astype(jnp.int32)
 
+    col, row = cell_of(fx), cell_of(fy)
+    # Endpoint relative to its cell's centre, metres.
+    dx0 = (fx - col.astype(dtype) - 0.5) * res
+    dy0 = (fy - row.astype(dtype) - 0.5) * res
+    bc = -jnp.round(math.sqrt(2.0) * ux).astype(jnp.int32)  # one step back toward the sensor
+    br = -jnp.round(math.sqrt(2.0) * uy).astype(jnp.int32)
     thr = c(occupied_threshold)
-    cand = (read(cells) > thr) & ~(read(fcells) > thr)
-    centre = grid.cell_to_world(spec, cells).astype(dtype)  # (B, K, 2)
-    d2 = jnp.sum((e[:, None, :] - centre) ** 2, axis=-1)
-    big = jnp.asarray(1e6, dtype)
-    best = jnp.min(jnp.where(cand, d2, big), axis=-1)
-    found = jnp.any(cand, axis=-1) & valid
+
+    def occupied(rr, cc):  # off the grid: unknown (log-odds 0), occupied iff 0 > thr
+        inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+        idx = jnp.where(inside, rr * w + cc, 0) + base
+        v = jnp.where(inside, flat_g.at[idx].get(mode="promise_in_bounds"), jnp.zeros((), dtype))
+        return v > thr
+
+    bigd = jnp.asarray(1e6, dtype)
+    best = jnp.full(r.shape, bigd)
+    found = jnp.zeros(r.shape, bool)
+    for dr in range(-k, k + 1):  # static unrolled kernel: one small gather per offset
+        for dc in range(-k, k + 1):
+            rr, cc = row + dr, col + dc
+            cand = occupied(rr, cc) & ~occupied(rr + br, cc + bc)
+            d2 = (dx0 - dc * res) ** 2 + (dy0 - dr * res) ** 2
+            best = jnp.minimum(best, jnp.where(cand, d2, bigd))
+            found = found | cand
+    found = found & valid
     zero = jnp.zeros((), dtype)
     s = jnp.sum(jnp.where(found, jnp.exp(-jnp.where(found, best, zero) / c(sigma)), zero))
     ls = c(likelihood_sigma)

@@ -46,14 +46,50 @@ def systematic_resample(
     return jnp.minimum(idx, n - 1).astype(jnp.int32)
 
 
+def _permute_rows(arrays: tuple[Array, ...], idx: Array) -> tuple[Array, ...]:
+    """``a[idx]`` for each array (rows = first axis), in place, for a non-decreasing ``idx``.
+
+    Only the rows with ``idx[k] != k`` are copied, one ``dynamic_update_slice`` each in two
+    ``while_loop``s over the moved rows: first the rows with ``idx[k] > k`` in ascending ``k``,
+    then those with ``idx[k] < k`` in descending ``k``. For non-decreasing ``idx`` no copy reads
+    a row that an earlier copy overwrote (a row ``j`` read by a later copy of the ascending pass
+    has ``j > k`` for every ``k`` written so far; in the descending pass ``j < k``; and a row
+    written by one pass is never read by the other). A gather ``a[idx]`` would instead copy every
+    row into a new buffer (the maps of all particles: 77 MB for 30 particles of 800 x 800 cells).
+    """
+    n = idx.shape[0]
+    k = jnp.arange(n, dtype=idx.dtype)
+    up, down = idx > k, idx < k
+    order_up = jnp.argsort(jnp.where(up, k, n + k), stable=True)  # moved rows first, ascending
+    order_down = jnp.argsort(jnp.where(down, -k, n + k), stable=True)  # then descending
+
+    def copy_rows(order, count, arrays):
+        def body(i, arrs):
+            dst = order[i]
+            src = idx[dst]
+            return tuple(
+                jax.lax.dynamic_update_index_in_dim(
+                    a, jax.lax.dynamic_index_in_dim(a, src, 0, keepdims=True), dst, 0
+                )
+                for a in arrs
+            )
+
+        return jax.lax.fori_loop(0, count, body, arrays)
+
+    arrays = copy_rows(order_up, jnp.sum(up), arrays)
+    return copy_rows(order_down, jnp.sum(down), arrays)
+
+
 def resample(
     particles: ParticleSet, *, key: PRNGKey, threshold: float = 0.5
 ) -> tuple[ParticleSet, Array]:
-    """Resample when ``N_eff < threshold * N`` (a ``lax.cond``); otherwise return the set unchanged.
+    """Resample when ``N_eff < threshold * N``; otherwise return the set unchanged.
 
-    Resampling gathers poses, grids and trajectories with :func:`systematic_resample`'s indices
+    Resampling copies poses, grids and trajectories with :func:`systematic_resample`'s indices
     and resets the log-weights to uniform ``-log N``; ``num_resamples`` counts it. With
-    ``N_eff >= threshold * N`` the set (weights included) is returned as is.
+    ``N_eff >= threshold * N`` the set (weights included) is returned as is. The grids and
+    trajectories are permuted in place, copying only the particles that are replaced (no
+    ``lax.cond``, no full copy of the maps; see ``_permute_rows``).
 
     Args:
         particles: the set, log-weights normalised or not.
@@ -69,23 +105,26 @@ def resample(
     threshold = float(threshold)
     if not 0.0 <= threshold <= 1.0:
         raise ValueError(f"threshold must be in [0, 1], got {threshold}")
+    return _resample_if(particles, jnp.ones((), bool), key=key, threshold=threshold)
+
+
+def _resample_if(
+    particles: ParticleSet, allowed: Array, *, key: PRNGKey, threshold: float
+) -> tuple[ParticleSet, Array]:
+    """:func:`resample`, and only where the boolean scalar ``allowed`` is true."""
     n = particles.num_particles
     lw = particles.log_weights
-    do = effective_sample_size(lw) < threshold * n
-
-    def yes(p: ParticleSet) -> ParticleSet:
-        idx = systematic_resample(p.log_weights, key=key)
-        return ParticleSet(
-            poses=p.poses[idx],
-            log_weights=jnp.full_like(p.log_weights, -jnp.log(jnp.asarray(float(n), lw.dtype))),
-            grids=p.grids[idx],
-            trajectories=p.trajectories[idx],
-            step_index=p.step_index,
-            num_resamples=p.num_resamples + 1,
-            motion_since_update=p.motion_since_update,
-        )
-
-    def no(p: ParticleSet) -> ParticleSet:
-        return p
-
-    return jax.lax.cond(do, yes, no, particles), do
+    do = allowed & (effective_sample_size(lw) < threshold * n)
+    idx = jnp.where(do, systematic_resample(lw, key=key), jnp.arange(n, dtype=jnp.int32))
+    grids, trajectories = _permute_rows((particles.grids, particles.trajectories), idx)
+    uniform = jnp.full_like(lw, -jnp.log(jnp.asarray(float(n), lw.dtype)))
+    out = ParticleSet(
+        poses=particles.poses[idx],
+        log_weights=jnp.where(do, uniform, lw),
+        grids=grids,
+        trajectories=trajectories,
+        step_index=particles.step_index,
+        num_resamples=particles.num_resamples + do.astype(particles.num_resamples.dtype),
+        motion_since_update=particles.motion_since_update,
+    )
+    return out, do

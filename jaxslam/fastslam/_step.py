@@ -8,7 +8,7 @@ One step per laser scan (GMapping's loop, Grisetti et al. 2007):
    ``num_iterations = 0`` the plain odometry proposal is kept;
 3. weight ``log w_i += likelihood_scale * log p(z | x_i', m_i)`` (likelihood field), normalise with
    ``logsumexp``;
-4. map: :func:`jaxslam.grid.integrate_scan` of the scan into ``m_i`` at ``x_i'``;
+4. map: :func:`jaxslam.grid.integrate_scans` of the scan into every ``m_i`` at its ``x_i'``;
 5. systematic resampling when ``N_eff < N/2`` (:func:`resample`).
 
 GMapping's options (Grisetti et al. 2007 and its code): ``scorer="kernel"`` scores a scan by the
@@ -46,9 +46,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from .. import geometry, grid, models
 from .._types import PRNGKey
 from ..sim._checks import check_value, concrete
-from ._kernel import kernel_score
+from ._kernel import _kernel_score
 from ._particles import ParticleSet, best_particle, effective_sample_size, normalize_log_weights
-from ._resample import resample
+from ._resample import _resample_if
 
 
 def _arr(x) -> Array:
@@ -377,7 +377,8 @@ def step(
     ``m_i <- integrate(m_i, x_i', z)``; trajectory row ``step_index`` ``<- x_i'``; resample when
     ``N_eff < threshold N``. With update gating (``params.update_distance``/``update_angle``)
     a scan before enough motion only sets ``x_i' = x_i ⊕ (u + w_i)`` (matched against the
-    unchanged map with ``match_between_updates``) and records it; the gate is a ``lax.cond``.
+    unchanged map with ``match_between_updates``) and records it; the gate is no ``lax.cond``
+    (which would copy the maps) but the mapping and resampling loops running zero times.
     See the module docstring for the local distance maps. A concrete ``step_index`` past the
     last trajectory row is a ``ValueError``; under ``jit`` such a row write is dropped (``run``
     checks the row count before it starts).
@@ -443,94 +444,69 @@ def step(
     sampled = jax.vmap(models.odometry_motion, in_axes=(0, None, 0))(poses, u, w)
     t = particles.step_index
     moved = particles.motion_since_update.astype(dtype) + jnp.stack([dist, adt])
-    moved_set = ParticleSet(
-        poses=sampled,
-        log_weights=particles.log_weights,
-        grids=particles.grids,
-        trajectories=particles.trajectories.at[:, t].set(sampled, mode="drop"),
-        step_index=t + 1,
-        num_resamples=particles.num_resamples,
-        motion_since_update=moved,
-    )
     use = z <= params.match_range
     if params.scorer == "kernel":  # no-return readings have no endpoint to match
         use = use & (z < params.mapping.max_range.astype(dtype))
     z_match = jnp.where(use, z, jnp.full_like(z, jnp.nan))
-
-    def update(_: ParticleSet) -> tuple[ParticleSet, StepInfo]:
-        return _update(particles, sampled, z, z_match, angles, k_resample, params)
-
-    def skip(p: ParticleSet) -> tuple[ParticleSet, StepInfo]:
-        zero = jnp.zeros((n,), dtype)
-        if params.match_between_updates and params.num_iterations > 0:
-            x, _ = jax.vmap(_proposal(z_match, angles, params))(p.grids, p.poses)
-            p = eqx.tree_at(
-                lambda q: (q.poses, q.trajectories),
-                p,
-                (x, particles.trajectories.at[:, t].set(x, mode="drop")),
-            )
-        info = StepInfo(
-            n_eff=effective_sample_size(p.log_weights),
-            resampled=jnp.zeros((), bool),
-            log_likelihood=zero,
-            hits_outside=jnp.zeros((n,), jnp.int32),
-            updated=jnp.zeros((), bool),
-        )
-        return p, info
-
-    if params.update_distance == 0.0 and params.update_angle == 0.0:
-        return update(moved_set)
-    do = (t == 0) | (moved[0] >= params.update_distance) | (moved[1] >= params.update_angle)
-    return jax.lax.cond(do, update, skip, moved_set)
-
-
-def _update(
-    particles: ParticleSet,
-    sampled: Array,
-    z: Array,
-    z_match: Array,
-    angles: Array,
-    k_resample: PRNGKey,
-    params: FastSlamParams,
-) -> tuple[ParticleSet, StepInfo]:
-    """Match, weight, map and (maybe) resample at the sampled poses (see :func:`step`)."""
-    spec = params.spec
-    dtype = sampled.dtype
+    gated = params.update_distance != 0.0 or params.update_angle != 0.0
+    if gated:
+        do = (t == 0) | (moved[0] >= params.update_distance) | (moved[1] >= params.update_angle)
+    else:
+        do = jnp.ones((), bool)
+    # No lax.cond on the particle set: a conditional copies its (N, H, W) maps. Scans that are
+    # not updates run the same program with the mapping and resampling loops at zero trips.
     propose = _proposal(z_match, angles, params)
-    new_poses, loglik = jax.vmap(propose)(particles.grids, sampled)
-    lw = normalize_log_weights(
-        particles.log_weights + params.likelihood_scale.astype(dtype) * loglik
+    if gated and not (params.match_between_updates or params.num_iterations == 0):
+        matched, loglik = jax.lax.cond(
+            do,
+            propose,
+            lambda g, x: (x, jnp.zeros((n,), dtype)),
+            particles.grids,
+            sampled,
+        )
+    else:
+        matched, loglik = propose(particles.grids, sampled)
+    lw = jnp.where(
+        do,
+        normalize_log_weights(
+            particles.log_weights + params.likelihood_scale.astype(dtype) * loglik
+        ),
+        particles.log_weights,
     )
-    grids = jax.vmap(grid.integrate_scan, in_axes=(0, None, 0, None, None, None))(
-        particles.grids, spec, new_poses, z, angles, params.mapping
+    # The maps are updated in place only if every read of the old maps is sequenced before the
+    # update: the final likelihood is read independently of ``matched``, so the update is made
+    # to depend on it through a test that is false for every float (NaN and inf included);
+    # without it XLA copies all the maps at every scan.
+    after_reads = ~jnp.any(loglik > jnp.inf)
+    grids = grid._mapping._integrate_scans(
+        particles.grids, spec, matched, z, angles, params.mapping, do & after_reads
     )
-    t = particles.step_index
-    traj = particles.trajectories.at[:, t].set(new_poses, mode="drop")
-    updated = ParticleSet(
-        poses=new_poses,
+    mapped = ParticleSet(
+        poses=matched,
         log_weights=lw,
         grids=grids,
-        trajectories=traj,
+        trajectories=particles.trajectories.at[:, t].set(matched, mode="drop"),
         step_index=t + 1,
         num_resamples=particles.num_resamples,
-        motion_since_update=jnp.zeros((2,), dtype),
+        motion_since_update=jnp.where(do, jnp.zeros((2,), dtype), moved),
     )
     n_eff = effective_sample_size(lw)
-    outside = jax.vmap(lambda x: _hits_outside(spec, x, z, angles, params.mapping))(new_poses)
-    outside = outside.astype(jnp.int32)
-    out, did = resample(updated, key=k_resample, threshold=params.resample_threshold)
+    outside = jax.vmap(lambda x: _hits_outside(spec, x, z, angles, params.mapping))(matched)
+    outside = jnp.where(do, outside.astype(jnp.int32), 0)
+    out, did = _resample_if(mapped, do, key=k_resample, threshold=params.resample_threshold)
     info = StepInfo(
         n_eff=n_eff,
         resampled=did,
-        log_likelihood=loglik,
+        log_likelihood=jnp.where(do, loglik, jnp.zeros_like(loglik)),
         hits_outside=outside,
-        updated=jnp.ones((), bool),
+        updated=do,
     )
     return out, info
 
 
 def _proposal(z_match: Array, angles: Array, params: FastSlamParams):
-    """``(grid, pose) -> (matched pose, log-likelihood there)`` of the configured scorer."""
+    """``(grids, poses) -> (matched poses, log-likelihoods there)`` of the configured scorer,
+    for all particles."""
     spec = params.spec
     dtype = angles.dtype
     if params.scorer == "kernel":
@@ -542,12 +518,25 @@ def _proposal(z_match: Array, angles: Array, params: FastSlamParams):
             occupied_threshold=params.occupied_threshold,
         )
 
+        ca, sa = jnp.cos(angles), jnp.sin(angles)
+
         def propose(g, x):
-            score = lambda y: kernel_score(g, spec, y, z_match, angles, **kw)[0]
+            score = lambda y: _kernel_score(
+                g.reshape(-1),
+                0,
+                spec,
+                (y[0], y[1], jnp.cos(y[2]), jnp.sin(y[2])),
+                z_match,
+                ca,
+                sa,
+                **kw,
+            )
             if params.num_iterations > 0:
-                x, _ = _hill_climb(score, x, params.match_step, params.num_iterations)
-                x = x.at[2].set(geometry.wrap_angle(x[2]))
-            return x, kernel_score(g, spec, x, z_match, angles, **kw)[1]
+                x, _ = _hill_climb(lambda y: score(y)[0], x, params.match_step,
+                                   params.num_iterations)  # fmt: skip
+            return x, score(x)[1]
+
+        propose_all = jax.vmap(propose)
 
     else:
         lf = eqx.tree_at(
@@ -567,7 +556,9 @@ def _proposal(z_match: Array, angles: Array, params: FastSlamParams):
                 num_iterations=params.num_iterations,
             )
 
-    return propose
+        propose_all = jax.vmap(propose)
+
+    return propose_all
 
 
 @eqx.filter_jit

@@ -122,37 +122,64 @@ def inverse_sensor_model(
 
     Static arguments: ``spec.resolution``, ``spec.shape``, ``params.usable_range``, ``params.step``.
     """
+    pose = _check_pose(pose)
+    r = jnp.asarray(range_).astype(pose.dtype)
+    a = jnp.asarray(angle).astype(pose.dtype)
+    if r.shape != () or a.shape != ():
+        raise ValueError(f"range_ and angle must be scalars, got shapes {r.shape} and {a.shape}")
+    cells, delta = _beam_updates(spec, pose, r[None], a[None], params)
+    return cells[0], delta[0]
+
+
+def _check_pose(pose) -> Array:
     pose = jnp.asarray(pose)
     if pose.shape != (3,):
         raise ValueError(f"pose must have shape (3,) as (x, y, theta), got {pose.shape}")
     if not jnp.issubdtype(pose.dtype, jnp.floating):
         pose = pose.astype(jnp.zeros(()).dtype)
+    return pose
+
+
+def _beam_updates(
+    spec: GridSpec, pose: Array, r: Array, a: Array, params: MappingParams
+) -> tuple[Int[Array, "B K+1 2"], Float[Array, "B K+1"]]:
+    """:func:`inverse_sensor_model` of ``B`` beams at once (rows: beams)."""
     dtype = pose.dtype
-    r = jnp.asarray(range_).astype(dtype)
-    a = jnp.asarray(angle).astype(dtype)
     step, num = _step(spec, params)
     usable = params.usable_range
     valid = jnp.isfinite(r) & (r >= 0)
     r = jnp.where(valid, r, jnp.zeros_like(r))
     hit = valid & (r < params.max_range.astype(dtype)) & (r <= usable)
     free_len = jnp.minimum(r, usable)
-    phi = pose[2] + a
-    u = jnp.stack([jnp.cos(phi), jnp.sin(phi)])
+    # Beam directions u_b = R(theta) (cos a_b, sin a_b) as a small matrix product of (cos theta,
+    # sin theta): the product is materialised once per pose, where cos(theta + a_b) per beam would
+    # be fused by XLA:CPU into (and recomputed at) every one of the K samples of the beam.
+    ca, sa = jnp.cos(a), jnp.sin(a)
+    rot = jnp.stack([jnp.stack([ca, -sa]), jnp.stack([sa, ca])])  # (2 out, 2 in, B)
+    cs = jnp.stack([jnp.cos(pose[2]), jnp.sin(pose[2])])
+    u = jnp.einsum("i,oib->bo", cs, rot, precision=jax.lax.Precision.HIGHEST)  # (B, 2)
     s = jnp.arange(num, dtype=dtype) * step
-    cells = world_to_cell(spec, pose[None, :2] + s[:, None] * u[None, :])  # (K, 2)
-    end = world_to_cell(spec, pose[:2] + r * u)  # (2,)
+    cells = world_to_cell(spec, pose[None, None, :2] + s[None, :, None] * u[:, None, :])
+    end = world_to_cell(spec, pose[None, :2] + r[:, None] * u)  # (B, 2)
     repeat = jnp.concatenate(
-        [jnp.zeros((1,), bool), jnp.all(cells[1:] == cells[:-1], axis=-1)], axis=0
+        [jnp.zeros(r.shape + (1,), bool), jnp.all(cells[:, 1:] == cells[:, :-1], axis=-1)], axis=1
     )
-    in_hit_cell = jnp.all(cells == end[None, :], axis=-1) & hit
-    free = valid & (s < free_len) & ~repeat & ~in_hit_cell & in_bounds(spec, cells)
+    in_hit_cell = jnp.all(cells == end[:, None, :], axis=-1) & hit[:, None]
+    free = (
+        valid[:, None]
+        & (s[None, :] < free_len[:, None])
+        & ~repeat
+        & ~in_hit_cell
+        & in_bounds(spec, cells)
+    )
     occ = hit & in_bounds(spec, end)
     l_free = params.l_free.astype(dtype)
     l_occ = params.l_occ.astype(dtype)
+    zero = jnp.zeros((), dtype)
     delta = jnp.concatenate(
-        [jnp.where(free, l_free, jnp.zeros_like(l_free)), jnp.where(occ, l_occ, 0.0 * l_occ)[None]]
+        [jnp.where(free, l_free, zero), jnp.where(occ, l_occ, zero)[:, None]], axis=1
     )
-    return jnp.concatenate([cells, end[None]], axis=0), delta
+    return jnp.concatenate([cells, end[:, None, :]], axis=1), delta
 
 
 def _check_grid(grid, spec: GridSpec) -> Array:
@@ -178,6 +205,7 @@ def integrate_scan(
     unknown beyond; no-return beams only clear). Samples outside the grid are dropped, never
     wrapped or clipped onto the border. Clamping is applied after the whole scan, at the touched
     cells only (a cell outside ``[l_min, l_max]`` that the scan does not touch keeps its value).
+    This is :func:`integrate_scans` with one map.
 
     Args:
         grid_logodds: ``(rows, cols)`` log-odds (0 = unknown), ``grid[row, col]`` as in
@@ -191,30 +219,201 @@ def integrate_scan(
     Returns:
         The updated grid (same dtype).
 
-    Example (one map per particle): ``jax.vmap(integrate_scan, in_axes=(0, None, 0, None, None,
-    None))(grids, spec, poses, ranges, angles, params)``.
+    Example (one map per particle): ``integrate_scans(grids, spec, poses, ranges, angles,
+    params)``; ``jax.vmap(integrate_scan, in_axes=(0, None, 0, None, None, None))`` gives the same
+    maps, more slowly on CPU (a batched scatter).
 
     Static arguments: ``spec.resolution``, ``spec.shape``, ``params.usable_range``,
     ``params.step``; the number of beams is a shape.
     """
     grid = _check_grid(grid_logodds, spec)
+    pose = _check_pose(pose)
+    return integrate_scans(grid[None], spec, pose[None], ranges, angles, params)[0]
+
+
+_PASS_SAMPLES = 16384  # ray samples per map and pass of integrate_scans
+
+
+def integrate_scans(
+    grids_logodds: Float[ArrayLike, "num_maps rows cols"],
+    spec: GridSpec,
+    poses: Float[ArrayLike, "num_maps 3"],
+    ranges: Float[ArrayLike, " num_beams"],
+    angles: Float[ArrayLike, " num_beams"],
+    params: MappingParams,
+) -> Float[Array, "num_maps rows cols"]:
+    """Add one scan to each of ``num_maps`` log-odds grids, taken at one pose per map (e.g. the
+    particles of a grid FastSLAM filter): :func:`integrate_scan` of every map.
+
+    The samples of all beams are laid end to end (beam ``b`` has ``min(K, floor(L_b / step) +
+    2)`` of them, ``L_b = min(r_b, usable_range)``) and processed ``16384`` at a time in a
+    ``lax.while_loop`` whose trip count depends on the ranges only: a scan of short ranges costs
+    a fraction of ``num_beams * K`` samples. Each pass adds its samples to all maps at once with a
+    scatter into the flattened ``(num_maps * rows * cols,)`` array; a second loop clamps the
+    touched cells.
+
+    Args:
+        grids_logodds: ``(num_maps, rows, cols)`` log-odds grids of ``spec``.
+        spec: the grid.
+        poses: ``(num_maps, 3)`` sensor pose of the scan in each map.
+        ranges, angles: the scan (shared by the maps), as in :func:`integrate_scan`.
+        params: the inverse sensor model.
+
+    Returns:
+        The updated ``(num_maps, rows, cols)`` grids.
+
+    Static arguments: as :func:`integrate_scan`; ``num_maps`` is a shape
+    (``num_maps * rows * cols < 2**31``).
+    """
+    return _integrate_scans(grids_logodds, spec, poses, ranges, angles, params, True)
+
+
+def _integrate_scans(grids_logodds, spec, poses, ranges, angles, params, active) -> Array:
+    """:func:`integrate_scans`; with a false boolean scalar ``active`` the grids are returned
+    unchanged at the cost of the setup only (no ``lax.cond``: the pass loops run zero times)."""
+    grids = jnp.asarray(grids_logodds)
+    if grids.ndim != 3 or grids.shape[1:] != spec.shape:
+        raise ValueError(
+            f"grids_logodds must have shape (num_maps, {spec.shape[0]}, {spec.shape[1]}) (the "
+            f"spec's), got {grids.shape}"
+        )
+    if not jnp.issubdtype(grids.dtype, jnp.floating):
+        raise ValueError(f"grids_logodds must be a floating array, got dtype {grids.dtype}")
+    poses = jnp.asarray(poses)
+    if not jnp.issubdtype(poses.dtype, jnp.floating):
+        poses = poses.astype(jnp.zeros(()).dtype)
+    n = grids.shape[0]
+    if poses.shape != (n, 3):
+        raise ValueError(f"poses must have shape ({n}, 3) (one pose per map), got {poses.shape}")
     ranges = jnp.asarray(ranges)
     angles = jnp.asarray(angles)
     if ranges.ndim != 1 or angles.shape != ranges.shape:
         raise ValueError(
             f"ranges and angles must be 1D of equal length, got {ranges.shape} and {angles.shape}"
         )
-    cells, delta = jax.vmap(lambda r, a: inverse_sensor_model(spec, pose, r, a, params))(
-        ranges, angles
-    )
     h, w = spec.shape
-    touched = (delta != 0) & in_bounds(spec, cells)
-    flat = jnp.where(touched, cells[..., 0] * w + cells[..., 1], h * w).reshape(-1)
-    g = grid.reshape(-1).at[flat].add(delta.reshape(-1).astype(grid.dtype), mode="drop")
-    lo, hi = params.l_min.astype(grid.dtype), params.l_max.astype(grid.dtype)
-    vals = g.at[flat].get(mode="fill", fill_value=0)
-    g = g.at[flat].set(jnp.clip(vals, lo, hi), mode="drop")
-    return g.reshape(h, w)
+    cells_total = n * h * w
+    if cells_total >= 2**31:
+        raise ValueError(
+            f"grids_logodds: {n} maps of {h} x {w} cells exceed int32 cell indices (2**31); use "
+            f"fewer maps or a coarser grid"
+        )
+    dtype = poses.dtype
+    r = ranges.astype(dtype)
+    a = angles.astype(dtype)
+    nb = r.shape[0]
+    step, num = _step(spec, params)
+    usable = params.usable_range
+    valid = jnp.isfinite(r) & (r >= 0)
+    r = jnp.where(valid, r, jnp.zeros_like(r))
+    hit = valid & (r < params.max_range.astype(dtype)) & (r <= usable)
+    free_len = jnp.minimum(r, usable)
+    # samples per beam: every k with k * step < free_len (one spare against rounding)
+    count = jnp.where(
+        valid & (free_len > 0),
+        jnp.minimum(num, jnp.floor(free_len / step).astype(jnp.int32) + 2),
+        0,
+    ).astype(jnp.int32)
+    ends = jnp.cumsum(count)
+    starts = ends - count
+    total = ends[-1]
+    size = min(_PASS_SAMPLES, nb * num)  # samples per map and pass
+    # Per map: cos/sin of the heading through a small matrix product, which XLA:CPU materialises
+    # (an elementwise cos would be fused into, and recomputed at, every sample of every pass);
+    # per beam: cos/sin of the angle. A sample's direction is R(theta_n) (cos a_b, sin a_b), so
+    # the per-sample work is arithmetic on (size,) arrays and the map's scalars, with gathers only
+    # of (size,) per-sample beam data shared by all maps.
+    cs = jnp.einsum(
+        "ni,ij->jn",
+        jnp.stack([jnp.cos(poses[:, 2]), jnp.sin(poses[:, 2])], axis=-1),
+        jnp.eye(2, dtype=dtype),
+        precision=jax.lax.Precision.HIGHEST,
+    )
+    ct, st = cs[0][:, None], cs[1][:, None]
+    px = poses[:, 0][:, None]
+    py = poses[:, 1][:, None]
+    base = (jnp.arange(n, dtype=jnp.int32) * (h * w))[:, None]  # (n, 1)
+    drop = jnp.asarray(cells_total, jnp.int32)
+    beam_ca, beam_sa = jnp.cos(a), jnp.sin(a)
+    o = spec.origin.astype(dtype)
+    res = spec.resolution
+
+    def cell(x, y):
+        """``floor((y - o_y) / r), floor((x - o_x) / r)`` as floats (as :func:`world_to_cell`;
+        compared as floats, a NaN or infinite point is never inside)."""
+        return jnp.floor((y - o[1]) / res), jnp.floor((x - o[0]) / res)
+
+    # hit cells, one per beam and map: (n, B)
+    bca, bsa = beam_ca[None, :], beam_sa[None, :]
+    ux0, uy0 = ct * bca - st * bsa, st * bca + ct * bsa
+    er, ec = cell(px + r[None, :] * ux0, py + r[None, :] * uy0)
+    occ = active & hit[None, :] & (er >= 0) & (er < h) & (ec >= 0) & (ec < w)
+    end_idx = jnp.where(occ, base + er.astype(jnp.int32) * w + ec.astype(jnp.int32), drop).reshape(
+        -1
+    )
+
+    def slot_data(p):
+        """Per-sample beam data of pass ``p``, shared by all maps: ``(size,)`` arrays."""
+        j = p * size + jnp.arange(size, dtype=jnp.int32)
+        b = jnp.minimum(
+            jnp.searchsorted(ends, j, side="right", method="scan_unrolled"), nb - 1
+        ).astype(jnp.int32)
+        k = j - starts[b]
+        sk = k.astype(dtype) * step
+        live = (j < total) & (k < count[b]) & (sk < free_len[b])
+        return sk, beam_ca[b], beam_sa[b], r[b], live, hit[b] & live, live & (k > 0)
+
+    def samples(data, i):
+        """Flat cell index of the free samples in map ``i`` (``cells_total`` = none): ``(size,)``.
+
+        One map at a time (in a ``fori_loop``): with the map's pose as scalars the arithmetic
+        vectorises; on ``(n, 1) x (1, size)`` broadcasts XLA:CPU runs it ~8x slower."""
+        sk, ca, sa, rb, live, hit_b, has_prev = data
+        c, s_, x0, y0 = (
+            jax.lax.dynamic_index_in_dim(v[:, 0], i, 0, False) for v in (ct, st, px, py)
+        )
+        ux, uy = c * ca - s_ * sa, s_ * ca + c * sa
+        cr, cc = cell(x0 + sk * ux, y0 + sk * uy)
+        sp = sk - step
+        pr, pc = cell(x0 + sp * ux, y0 + sp * uy)
+        hr, hc = cell(x0 + rb * ux, y0 + rb * uy)
+        repeat = has_prev & (cr == pr) & (cc == pc)
+        in_hit = hit_b & (cr == hr) & (cc == hc)
+        inside = (cr >= 0) & (cr < h) & (cc >= 0) & (cc < w)
+        free = live & inside & ~repeat & ~in_hit
+        flat = i * (h * w) + cr.astype(jnp.int32) * w + cc.astype(jnp.int32)
+        return jnp.where(free, flat, drop)
+
+    l_free = params.l_free.astype(grids.dtype)
+    l_occ = params.l_occ.astype(grids.dtype)
+    passes = jnp.where(active, (total + size - 1) // size, 0)
+    flat = grids.reshape(-1)
+    flat = flat.at[end_idx].add(jnp.full(end_idx.shape, l_occ), mode="drop")
+    lo, hi = params.l_min.astype(grids.dtype), params.l_max.astype(grids.dtype)
+
+    def add_one(data, i, g):
+        return g.at[samples(data, i)].add(jnp.full((size,), l_free), mode="drop")
+
+    def clamp_at(g, idx):
+        vals = g.at[idx].get(mode="clip")  # dropped indices (cells_total) read some cell
+        return g.at[idx].set(jnp.clip(vals, lo, hi), mode="drop")
+
+    # Each pass uses beam data gathered by the previous pass (a loop-carried array: gathered in
+    # the same iteration, XLA:CPU fuses the gathers into the index arithmetic, which then does
+    # not vectorise). The clamping passes recompute the indices (cheaper than keeping them).
+    def loop(update, g):
+        def body(carry):
+            p, g, data = carry
+            g = jax.lax.fori_loop(0, n, lambda i, g: update(data, i, g), g)
+            return p + 1, g, slot_data(p + 1)
+
+        init = (jnp.int32(0), g, slot_data(jnp.int32(0)))
+        return jax.lax.while_loop(lambda c: c[0] < passes, body, init)[1]
+
+    flat = loop(add_one, flat)
+    flat = loop(lambda data, i, g: clamp_at(g, samples(data, i)), flat)
+    flat = clamp_at(flat, end_idx)
+    return flat.reshape(grids.shape)
 
 
 def _check_scans_concrete(scans: Array) -> None:
