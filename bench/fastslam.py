@@ -8,14 +8,15 @@ weights ``l / (3 N)``), 180 beams, float32 maps. Two proposals side by side in o
 model, weight by the same likelihood).
 
 Memory: the particles' maps are one dense ``(N, H, W)`` float32 array (``N * H * W * 4`` bytes,
-twice that during a resampling gather); see ``jaxslam/fastslam/_particles.py`` for why.
+updated and resampled in place); see ``jaxslam/fastslam/_particles.py`` for why.
 
 Parts (each writes ``bench/results/fastslam*.json``):
 
 - ``--speed`` (default): ``--speed-scans`` scans from scan 100 on a 40 m x 40 m grid around
-  their start, for each ``--particles`` count and both proposals: first call (compile + run) and the
-  steady-state seconds per scan of a second call (``_common.time_jax``). Known-pose mapping speed
-  vs a NumPy baseline is ``bench/grid_mapping.py``.
+  their start, for each ``--particles`` count and both proposals, then ``--size-particles``
+  particles on the other ``--sizes`` (map side in metres): first call (compile + run) and the
+  steady-state seconds per scan (median of ``--repeats`` further calls, ``_common.time_jax``).
+  Known-pose mapping speed vs a NumPy baseline is ``bench/grid_mapping.py``.
 - ``--study``: ``--seeds`` seeds x ``--study-particles`` x both proposals over the first
   ``--study-scans`` scans (default: the whole log); success = relation error (consecutive
   GMapping-matched scans, mean) <= 0.10 m and <= 2 deg.
@@ -59,12 +60,13 @@ def make_params(fr, spec, n: int, proposal: str):
     return fastslam_params(fr, spec, n, iterations=25 if proposal == "scanmatch" else 0)
 
 
-def spec_40m(resolution: float, centre) -> object:
-    """A 40 m x 40 m grid centred on ``centre`` (the issue's memory example; Intel is ~30 m)."""
+def spec_square(metres: float, resolution: float, centre) -> object:
+    """A ``metres`` x ``metres`` grid centred on ``centre`` (40 m: the issue's memory example;
+    Intel is ~30 m across)."""
     from jaxslam import grid
 
-    cells = int(round(40.0 / resolution))
-    origin = np.floor((np.asarray(centre) - 20.0) / resolution) * resolution
+    cells = int(round(metres / resolution))
+    origin = np.floor((np.asarray(centre) - metres / 2) / resolution) * resolution
     return grid.GridSpec(origin=origin, resolution=resolution, shape=(cells,) * 2)
 
 
@@ -121,20 +123,24 @@ def speed(args) -> dict:
 
     # Scans 100.. (the robot stands still for the first ~25); the grid is centred on scan 100.
     fr, _, S, odom, inc, ranges = load(args.speed_scans, start=100)
-    spec = spec_40m(args.resolution, centre=np.asarray(odom[0, :2]))
     rows = []
-    for n in [int(v) for v in args.particles.split(",")]:
+    sizes = [float(v) for v in args.sizes.split(",")]
+    configs = [(40.0, int(n)) for n in args.particles.split(",")]
+    configs += [(m, args.size_particles) for m in sizes if m != 40.0]
+    for metres, n in configs:
+        spec = spec_square(metres, args.resolution, centre=np.asarray(odom[0, :2]))
         for proposal in ("scanmatch", "odometry"):
             params = make_params(fr, spec, n, proposal)
             p0 = fastslam.init_particles(n, odom[0], spec, S)
             f = lambda: fastslam.run(
                 p0, inc, ranges, key=jr.key(0), params=params, check_extent=False
             )
-            t = time_jax(lambda: f().trajectory, repeats=1)
+            t = time_jax(lambda: f().trajectory, repeats=args.repeats)
             upd = int(np.sum(np.asarray(f().updated)))
             row = dict(
                 particles=n,
                 proposal=proposal,
+                map_metres=metres,
                 scans=S,
                 updates=upd,
                 first_call_s=t["first_call_s"],
@@ -149,6 +155,7 @@ def speed(args) -> dict:
             out = dict(
                 resolution=args.resolution,
                 beams=int(ranges.shape[1]),
+                steady="median of --repeats calls after the first",
                 load_average=list(os.getloadavg()),
                 rows=rows,
             )
@@ -207,6 +214,9 @@ def main() -> None:
     ap.add_argument("--resolution", type=float, default=0.05)
     ap.add_argument("--particles", default="10,30,100,300")
     ap.add_argument("--speed-scans", type=int, default=60)
+    ap.add_argument("--sizes", default="20,40,80", help="map sides (m) of the map-size rows")
+    ap.add_argument("--size-particles", type=int, default=30, help="particles of those rows")
+    ap.add_argument("--repeats", type=int, default=3, help="steady-state calls (median)")
     ap.add_argument("--study-particles", default="10,30")
     ap.add_argument("--study-scans", type=int, default=None)
     ap.add_argument("--seeds", type=int, default=10)

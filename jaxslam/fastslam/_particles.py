@@ -1,13 +1,14 @@
 """The particle set of grid FastSLAM: poses, log-weights, one log-odds grid and path per particle.
 
 Memory layout. Every particle owns a dense log-odds grid, stacked as ``grids[(N, H, W)]``: the
-particle axis is an array axis, so mapping, matching and weighting are one ``jax.vmap`` and
-resampling is one gather ``grids[idx]``. The cost is ``N * H * W * itemsize`` bytes: 30 particles of
-a 40 m x 40 m map at 5 cm (800 x 800 cells) in float32 are ``30 * 640 000 * 4 = 76.8 MB`` (twice
-that during a resampling gather, and twice again in float64). Tree-shared maps (DP-SLAM, GMapping's
-reference-counted nodes) save memory but need pointer chasing that XLA cannot vectorise; at the
-sizes of the Intel log (30-100 particles) the dense stack fits a laptop and a GPU comfortably, and
-beyond that one lowers the resolution or the particle count.
+particle axis is an array axis, so matching and weighting are one ``jax.vmap``, mapping is one
+:func:`jaxslam.grid.integrate_scans` and resampling copies the replaced maps in place. The cost is
+``N * H * W * itemsize`` bytes: 30 particles of a 40 m x 40 m map at 5 cm (800 x 800 cells) in
+float32 are ``30 * 640 000 * 4 = 76.8 MB`` (twice that in float64; one more copy when
+:func:`jaxslam.fastslam.run` starts, as its input is not donated). Tree-shared maps (DP-SLAM,
+GMapping's reference-counted nodes) save memory but need pointer chasing that XLA cannot
+vectorise; at the sizes of the Intel log (30-100 particles) the dense stack fits a laptop and a
+GPU comfortably, and beyond that one lowers the resolution or the particle count.
 
 Trajectories are stored in full, ``trajectories[(N, T, 3)]`` with ``T`` the number of scans, and
 are gathered together with the grids on resampling (``T * 3 * itemsize`` bytes a particle: 65 kB
