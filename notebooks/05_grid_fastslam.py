@@ -18,7 +18,9 @@
 # with the relation error of Kümmerle et al. (2009) against GMapping's poses at the scans that
 # also appear in GMapping's corrected log (`intel-mrpt-raw_gfs_matches.txt`; GMapping is a
 # reference, not ground truth). Then the same filter with the plain odometry proposal
-# (`num_iterations = 0`), which with few particles cannot keep the map consistent.
+# (`num_iterations = 0`), which with few particles cannot keep the map consistent. Last, with the
+# `jaxslam fastslam` command's GMapping-style configuration, the success rate over seeds against
+# the number of particles for both proposals.
 #
 # Real data come from `JAXSLAM_DATA`; without it a simulated laser run in the built-in room is
 # used (scored against its true poses) and the notebook says so. `JAXSLAM_SMOKE=1` uses 80 scans,
@@ -185,3 +187,79 @@ fig.suptitle(f"grid FastSLAM, {source}; raw odometry: {float(e_odo.translation_m
              f"{np.degrees(float(e_odo.rotation_mean)):.2f}°")  # fmt: skip
 fig.tight_layout()
 print("wrote", plot.save(fig, os.path.join(OUT, "05_grid_fastslam.png")))
+
+# %% [markdown]
+# ## Success rate against the number of particles, for both proposals
+# The `jaxslam fastslam` command's configuration, written out here: GMapping's kernel score,
+# map updates after 0.5 m / 0.25 rad of odometry (matching also in between), motion-proportional
+# sampling noise, weights `l / (3 N)`, 25 hill-climbing iterations (0 for the odometry proposal),
+# float32 maps. A run succeeds when its relation error meets the issue's bound (0.10 m and 2°),
+# measured as the issue and `bench/fastslam.py` do: over consecutive reference scans only (the
+# figures above use every pair of reference scans, which weighs long-range drift). Seeds change
+# the sampling noise and resampling. The study the issue asks for (10 seeds, 30 particles, the
+# whole log) is `python -m bench.fastslam --study`; its result is in
+# `bench/results/fastslam_study.json`. Smoke mode: 4 particles, 2 seeds, scan-matched only.
+
+# %%
+counts = (4,) if SMOKE else (5, 10, 30)
+seeds = range(2 if SMOKE else 5)
+proposals = (("scan-matched", 25),) if SMOKE else (("scan-matched", 25), ("odometry", 0))
+z32 = jnp.asarray(scans, jnp.float32)
+inc32 = jnp.asarray(inc, jnp.float32)
+con_i, con_j = jnp.asarray(ref_index[:-1]), jnp.asarray(ref_index[1:])
+con_rel = jax.vmap(geometry.between)(jnp.asarray(ref_pose[:-1]), jnp.asarray(ref_pose[1:]))
+
+
+# the estimate leaves the raw odometry's extent: a grid 17 m beyond it, as bench/fastslam.py uses
+study_spec = grid.spec_from_poses(odo_pose, resolution=0.1, max_range=usable, margin=7.0)
+
+
+def gmapping_params(n, iterations):
+    return fastslam.FastSlamParams(
+        spec=study_spec,
+        angles=angles,
+        odometry_cov=np.diag([0.01, 0.01, 0.005]) ** 2,
+        mapping=grid.MappingParams(max_range=r_max, usable_range=usable),
+        num_iterations=iterations,
+        match_range=15.0,
+        match_step=(0.1, 0.1, 0.1),
+        likelihood_scale=1.0 / (3.0 * n),
+        scorer="kernel",
+        motion_noise=(0.1, 0.2, 0.1, 0.2),
+        update_distance=0.5,
+        update_angle=0.25,
+        match_between_updates=True,
+    )
+
+
+success = {}
+for (label, iterations), n in itertools.product(proposals, counts):
+    prm = gmapping_params(n, iterations)
+    start = fastslam.init_particles(n, jnp.asarray(odo_pose[0], jnp.float32), study_spec, S)
+    ok, err, t0 = [], [], time.perf_counter()
+    for seed in seeds:
+        r = fastslam.run(start, inc32, z32, key=jr.key(seed), params=prm)
+        e = metrics.relation_error(r.trajectory, con_i, con_j, con_rel)
+        et, er = float(e.translation_mean), float(np.degrees(float(e.rotation_mean)))
+        ok.append(et <= 0.10 and er <= 2.0)
+        err.append(et)
+    success[label, n] = float(np.mean(ok))
+    print(f"{label:13s} {n:3d} particles: success {sum(ok)}/{len(ok)}, relation error "
+          f"{min(err):.3f}-{max(err):.3f} m ({time.perf_counter() - t0:.1f} s incl. "
+          "compilation)")  # fmt: skip
+assert all(0.0 <= v <= 1.0 for v in success.values())
+if not SMOKE:  # the scan-matched proposal with the most particles must be the most reliable
+    assert success["scan-matched", counts[-1]] >= success["odometry", counts[-1]]
+
+fig, ax = plt.subplots(figsize=(6, 4))
+for label, _ in proposals:
+    ax.plot(counts, [success[label, n] for n in counts], "o-", label=f"{label} proposal")
+ax.set_xscale("log")
+ax.set_xticks(counts, [str(n) for n in counts])
+ax.set_ylim(-0.05, 1.05)
+ax.set_xlabel("particles")
+ax.set_ylabel(f"success rate over {len(seeds)} seeds")
+ax.set_title(f"grid FastSLAM, {source}: relation error ≤ 0.10 m and ≤ 2°")
+ax.legend()
+fig.tight_layout()
+print("wrote", plot.save(fig, os.path.join(OUT, "05_success_rate.png")))
