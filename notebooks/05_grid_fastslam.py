@@ -190,15 +190,20 @@ print("wrote", plot.save(fig, os.path.join(OUT, "05_grid_fastslam.png")))
 
 # %% [markdown]
 # ## Success rate against the number of particles, for both proposals
-# The `jaxslam fastslam` command's configuration, written out here: GMapping's kernel score,
+# The `jaxslam fastslam` command's filter settings, written out here: GMapping's kernel score,
 # map updates after 0.5 m / 0.25 rad of odometry (matching also in between), motion-proportional
 # sampling noise, weights `l / (3 N)`, 25 hill-climbing iterations (0 for the odometry proposal),
-# float32 maps. A run succeeds when its relation error meets the issue's bound (0.10 m and 2°),
-# measured as the issue and `bench/fastslam.py` do: over consecutive reference scans only (the
-# figures above use every pair of reference scans, which weighs long-range drift). Seeds change
-# the sampling noise and resampling. The study the issue asks for (10 seeds, 30 particles, the
-# whole log) is `python -m bench.fastslam --study`; its result is in
-# `bench/results/fastslam_study.json`. Smoke mode: 4 particles, 2 seeds, scan-matched only.
+# float32 maps; but on this notebook's 10 cm grid with 10 m of usable range (the command maps
+# 30 m at 5 cm). Measured at full size (2026-12-18): scan-matched 0/5, 2/5, 2/5 successes with
+# 5, 10, 30 particles (relation error 0.10-0.17, 0.07-0.15, 0.095-0.112 m); odometry proposal
+# 0/5 at every count (0.17-0.27 m). The whole log with the command's settings (5 cm, 30 m) gives
+# 10/10 with 30 particles (0.058-0.079 m). A run succeeds when its relation error meets the
+# issue's bound (0.10 m and 2°), measured as the issue and `bench/fastslam.py` do: over
+# consecutive reference scans only (the figures above use every pair of reference scans, which
+# weighs long-range drift). Seeds change the sampling noise and resampling. The study the issue
+# asks for (10 seeds, 30 particles, the whole log) is `python -m bench.fastslam --study`; its
+# result is in `bench/results/fastslam_study.json`. Smoke mode: 4 particles, 2 seeds,
+# scan-matched only.
 
 # %%
 counts = (4,) if SMOKE else (5, 10, 30)

@@ -45,6 +45,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .. import geometry, grid, models
 from .._types import PRNGKey
+from ..grid._mapping import _integrate_scans
 from ..sim._checks import check_value, concrete
 from ._kernel import _kernel_score
 from ._particles import ParticleSet, best_particle, effective_sample_size, normalize_log_weights
@@ -478,7 +479,7 @@ def step(
     # to depend on it through a test that is false for every float (NaN and inf included);
     # without it XLA copies all the maps at every scan.
     after_reads = ~jnp.any(loglik > jnp.inf)
-    grids = grid._mapping._integrate_scans(
+    grids = _integrate_scans(
         particles.grids, spec, matched, z, angles, params.mapping, do & after_reads
     )
     mapped = ParticleSet(
