@@ -8,20 +8,25 @@ closed-form 2 × 2 innovation inverse, ``lax.cond`` between update and initialis
 ``lax.scan``, jit, and ``vmap`` over runs. Both are checked to agree (final mean and covariance,
 float64, 1e-9).
 
-Every timing is recorded twice: wall time (``steady_s``, the median of repeats) and process CPU
-time (``cpu_steady_s``, the least of repeats; ``time.process_time``). On a shared, loaded machine
-the wall time of a single-threaded computation includes the time spent waiting for a core, and
-that wait differs between the filterpy and the jaxslam phases of one run; CPU time does not
-count it, so ``ratios_vs_filterpy_cpu`` is the load-robust comparison (the two agree on a quiet
-machine, where XLA and NumPy use one thread each at these sizes).
+The headline numbers come from ``--rounds`` interleaved rounds (each round: one filterpy run,
+then the jaxslam single run and the float64 and float32 batches, each compiled once beforehand);
+each figure is the least wall time over the rounds (``steady_s``; the median is kept as
+``median_s``). On this shared, noisy machine the speed of a core drifts by up to 2x over
+minutes, so timing the anchor and jaxslam minutes apart moves the ratio by as much; interleaving
+exposes both to the same drift and the least time is the one least disturbed by it. Process CPU
+time (``cpu_steady_s``, least over the rounds) is recorded too: it is not disturbed by waiting
+for a core, but it counts every thread, and XLA runs the batch's O(n²) covariance pass on both
+cores (filterpy's small NumPy products run on one), so ``ratios_vs_filterpy_cpu`` is below the
+wall ratio for the batches.
 
-Run: ``python -m bench.ekf_slam [--runs 1000] [--chunk 64] [--chunks 32 128 250]``.
+Run: ``python -m bench.ekf_slam [--runs 1000] [--chunk 64] [--rounds 5] [--chunks 32 128 250]``.
 Writes ``bench/results/ekf_slam.json``. Latest numbers: see the JSON and the report of the run.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import numpy as np
@@ -123,6 +128,7 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--chunk", type=int, default=64)
     ap.add_argument("--chunks", type=int, nargs="*", default=[], help="extra chunk sizes to time")
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds")
     ap.add_argument("--sweep", type=int, nargs="*", default=[20, 100, 400])
     ap.add_argument("--sweep-steps", type=int, default=100)
     args = ap.parse_args(argv)
@@ -132,7 +138,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from bench._common import time_jax, time_python, write_result
+    from bench._common import time_jax, write_result
 
     def cpu_time(fn, *a, repeats=3):
         """Least process CPU time of ``repeats`` calls (after the timed warm-up of time_jax)."""
@@ -150,20 +156,12 @@ def main(argv=None):
     # warm-up first: the first call also pays filterpy's (scipy's) import and NumPy's first-call
     # costs, which are not a per-step cost (timing it inflated the ratios of earlier versions)
     x_fp, P_fp = filterpy_run(p, L)
-    fp = time_python(filterpy_run, p, L, repeats=3)
-    best = float("inf")
-    for _ in range(3):
-        c0 = time.process_time()
-        filterpy_run(p, L)
-        best = min(best, time.process_time() - c0)
-    fp["cpu_steady_s"] = best
 
     def make_run(dtype, Lc):
-        def run(odo, z):
+        def run(odo, z, ids):
             b0 = filters.Gaussian(
                 mean=jnp.asarray(p["x0"], dtype), cov=jnp.asarray(1e-6 * np.eye(3), dtype)
             )
-            ids = jnp.asarray(p["ids"])
             valid = jnp.ones(ids.shape, bool)
             r = filters.run_ekf_slam(
                 models.odometry_motion,
@@ -180,11 +178,17 @@ def main(argv=None):
 
         return run
 
+    def compiled(fn, *a):
+        """Compile ahead, then one warm-up call; returns (callable, compile seconds)."""
+        t0 = time.perf_counter()
+        c = jax.jit(fn).lower(*a).compile()
+        jax.block_until_ready(c(*a))
+        return c, time.perf_counter() - t0
+
+    ids1 = jnp.asarray(p["ids"])
     odo64, z64 = jnp.asarray(p["odo"]), jnp.asarray(p["z"])
-    one = jax.jit(make_run(jnp.float64, L))
-    t_one = time_jax(one, odo64, z64)
-    t_one["cpu_steady_s"] = cpu_time(one, odo64, z64, repeats=5)
-    m, P = one(odo64, z64)
+    one, one_compile = compiled(make_run(jnp.float64, L), odo64, z64, ids1)
+    m, P = one(odo64, z64, ids1)
     agree = {
         "max_abs_mean_diff": float(np.max(np.abs(np.asarray(m) - x_fp))),
         "max_abs_cov_diff": float(np.max(np.abs(np.asarray(P) - P_fp))),
@@ -192,28 +196,79 @@ def main(argv=None):
     agree["ok_1e-9"] = agree["max_abs_mean_diff"] < 1e-9 and agree["max_abs_cov_diff"] < 1e-9
 
     N = args.runs
-    batch, chunk_sweep = {}, {}
+
+    def batch_args(C, dt, ids_per_run):
+        rng = np.random.default_rng(1)
+        odo_b = jnp.asarray(p["odo"][None] + 1e-3 * rng.standard_normal((C, T, 3)), dt)
+        z_b = jnp.broadcast_to(jnp.asarray(p["z"], dt), (C, T, PER, 2))
+        ids_b = jnp.broadcast_to(ids1, (C, T, PER)) if ids_per_run else ids1
+        return odo_b, z_b, ids_b
+
+    # (name, callable, args, runs per call); the batches share one measurement schedule (ids
+    # unbatched: the landmark-initialisation branch is skipped where no run needs it); the
+    # "ids_per_run" variants pass the same ids per run, as a Monte Carlo batch of simulated runs
+    # does, so that branch runs (masked) at every measurement
+    C0 = min(args.chunk, N)
+    cases = [("filterpy", None, None, 1), ("one_run", one, (odo64, z64, ids1), 1)]
+    compile_s = {"one_run": one_compile}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
-        many = jax.jit(jax.vmap(make_run(dt, L)))
-        for C in sorted({min(c, N) for c in [args.chunk, *args.chunks]}):
-            rng = np.random.default_rng(1)
-            odo_b = jnp.asarray(p["odo"][None] + 1e-3 * rng.standard_normal((C, T, 3)), dt)
-            z_b = jnp.broadcast_to(jnp.asarray(p["z"], dt), (C, T, PER, 2))
-            tm = time_jax(many, odo_b, z_b, repeats=2)
-            tm["cpu_steady_s"] = cpu_time(many, odo_b, z_b, repeats=2)
+        for per_run in (False, True):
+            key = name + ("_ids_per_run" if per_run else "")
+            a = batch_args(C0, dt, per_run)
+            fn = jax.vmap(make_run(dt, L), in_axes=(0, 0, 0 if per_run else None))
+            c, compile_s[key] = compiled(fn, *a)
+            cases.append((key, c, a, C0))
+    wall = {k: [] for k, *_ in cases}
+    cpu = {k: [] for k, *_ in cases}
+    for _ in range(args.rounds):
+        for key, c, a, _n in cases:
+            t0, c0 = time.perf_counter(), time.process_time()
+            if c is None:
+                filterpy_run(p, L)
+            else:
+                jax.block_until_ready(c(*a))
+            wall[key].append(time.perf_counter() - t0)
+            cpu[key].append(time.process_time() - c0)
+
+    def timing(key):
+        return {
+            "steady_s": min(wall[key]),
+            "median_s": statistics.median(wall[key]),
+            "cpu_steady_s": min(cpu[key]),
+            "rounds": len(wall[key]),
+        }
+
+    fp = timing("filterpy")
+    t_one = {**timing("one_run"), "compile_s": compile_s["one_run"]}
+    batch = {}
+    for key, _c, _a, C in cases[2:]:
+        tm = {**timing(key), "compile_s": compile_s[key]}
+        chunks = -(-N // C)
+        total = tm["steady_s"] * chunks
+        batch[key] = {
+            **tm,
+            "runs": chunks * C,
+            "chunk": C,
+            "total_s": total,
+            "run_steps_per_s": chunks * C * T / total,
+            "cpu_run_steps_per_s": C * T / tm["cpu_steady_s"],
+        }
+
+    chunk_sweep = {}  # extra chunk sizes, timed after the rounds (not interleaved)
+    for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
+        for C in sorted({min(c, N) for c in args.chunks}):
+            a = batch_args(C, dt, False)
+            many = jax.jit(jax.vmap(make_run(dt, L), in_axes=(0, 0, None)))
+            tm = time_jax(many, *a, repeats=2)
+            tm["cpu_steady_s"] = cpu_time(many, *a, repeats=2)
             chunks = -(-N // C)
-            total = tm["steady_s"] * chunks
-            entry = {
+            chunk_sweep.setdefault(name, {})[str(C)] = {
                 **tm,
                 "runs": chunks * C,
                 "chunk": C,
-                "total_s": total,
-                "run_steps_per_s": chunks * C * T / total,
+                "run_steps_per_s": chunks * C * T / (tm["steady_s"] * chunks),
                 "cpu_run_steps_per_s": C * T / tm["cpu_steady_s"],
             }
-            chunk_sweep.setdefault(name, {})[str(C)] = entry
-            if C == min(args.chunk, N):
-                batch[name] = entry
 
     sweep = {}
     for Ls in args.sweep:
@@ -222,8 +277,9 @@ def main(argv=None):
         p_saved = dict(p)
         p.update(ps)
         fn = jax.jit(make_run(jnp.float64, Ls))
-        tt = time_jax(fn, jnp.asarray(ps["odo"]), jnp.asarray(ps["z"]), repeats=3)
-        tt["cpu_steady_s"] = cpu_time(fn, jnp.asarray(ps["odo"]), jnp.asarray(ps["z"]))
+        sa = (jnp.asarray(ps["odo"]), jnp.asarray(ps["z"]), jnp.asarray(ps["ids"]))
+        tt = time_jax(fn, *sa, repeats=3)
+        tt["cpu_steady_s"] = cpu_time(fn, *sa)
         p.clear()
         p.update(p_saved)
         sweep[str(Ls)] = {
@@ -250,6 +306,8 @@ def main(argv=None):
             "one_run": (T / t_one["steady_s"]) / fp_sps,
             "vmap_float64": batch["float64"]["run_steps_per_s"] / fp_sps,
             "vmap_float32": batch["float32"]["run_steps_per_s"] / fp_sps,
+            "vmap_float64_ids_per_run": batch["float64_ids_per_run"]["run_steps_per_s"] / fp_sps,
+            "vmap_float32_ids_per_run": batch["float32_ids_per_run"]["run_steps_per_s"] / fp_sps,
         },
         "ratios_vs_filterpy_cpu": {
             "one_run": fp["cpu_steady_s"] / t_one["cpu_steady_s"],

@@ -131,12 +131,9 @@ def slam_predict(
     return eqx.tree_at(lambda s: (s.mean, s.cov), state, (mean, cov))
 
 
-def _cols(P: Array, i0: Array) -> Array:
-    """``P[:, idx]`` with ``idx = [0, 1, 2, i0, i0 + 1]`` (pose and one landmark), ``(n, 5)``."""
-    return jnp.concatenate([P[:, :3], jax.lax.dynamic_slice_in_dim(P, i0, 2, axis=1)], axis=1)
-
-
-def _rows(P: Array, i0: Array) -> Array:
+def _pose_and_landmark_rows(P: Array, i0: Array) -> Array:
+    """``P[idx, :]`` with ``idx = [0, 1, 2, i0, i0 + 1]`` (pose and one landmark), ``(5, n)``:
+    contiguous rows (``P`` is exactly symmetric, so these are also the columns ``P[:, idx]ᵀ``)."""
     return jnp.concatenate([P[:3], jax.lax.dynamic_slice_in_dim(P, i0, 2, axis=0)], axis=0)
 
 
@@ -166,29 +163,47 @@ def _inv2(S: Array) -> tuple[Array, Array]:
     return inv, det
 
 
+def _small_matmul(A: Array, B: Array) -> Array:
+    """``A @ B`` for a small inner dimension, as a sum of elementwise products (XLA:CPU fuses it
+    with its producers and consumers; a ``dot`` is a separate, per-call-overhead-dominated kernel
+    at these sizes, and under ``vmap`` a batched one)."""
+    out = A[:, 0, None] * B[None, 0]
+    for k in range(1, A.shape[1]):
+        out = out + A[:, k, None] * B[None, k]
+    return out
+
+
 def _update_arrays(mean, P, z, slot, R, valid):
-    """The arithmetic of :func:`slam_update` on bare arrays; returns ``(mean', P', info)``."""
+    """The arithmetic of :func:`slam_update` on bare arrays; returns ``(mean', P', info)``.
+
+    Everything is computed on rows (``Cᵀ = H P``, ``Kᵀ``, ``Fᵀ`` are ``(2, n)``), so the final
+    O(n²) pass reads contiguous memory; the small products are written out elementwise."""
     dtype = mean.dtype
     i0 = 3 + 2 * slot
     zhat, Hx, Hm = _predicted_measurement(mean, slot)
     Hs = jnp.concatenate([Hx, Hm], axis=1)  # (2, 5)
     z_safe = jnp.where(valid, z, jax.lax.stop_gradient(zhat))
     nu = jnp.where(valid, models.range_bearing_residual(z_safe, zhat), jnp.zeros((2,), dtype))
-    Pc = _cols(P, i0)  # P[:, idx], (n, 5)
-    C = Pc @ Hs.T  # P Hᵀ, (n, 2)
-    S = _symmetrize(Hs @ _rows(C, i0) + R)  # H P Hᵀ + R from the 5 rows idx of C
+    Ct = _small_matmul(Hs, _pose_and_landmark_rows(P, i0))  # (P Hᵀ)ᵀ = H P, (2, n)
+    Cs = jnp.concatenate([Ct[:, :3], jax.lax.dynamic_slice_in_dim(Ct, i0, 2, axis=1)], axis=1)
+    S = _symmetrize(_small_matmul(Cs, Hs.T) + R)  # H P Hᵀ + R, (2, 2)
     Sinv, det = _inv2(S)
-    K = jnp.where(valid, C @ Sinv, jnp.zeros_like(C))  # (n, 2)
-    new_mean = mean + K @ nu
-    new_mean = new_mean.at[2].set(jnp.where(valid, geometry.wrap_angle(new_mean[2]), mean[2]))
     # Joseph form, expanded: (I − K H) P (I − K H)ᵀ + K R Kᵀ = P − K Cᵀ − C Kᵀ + K S Kᵀ
     #                                                         = P − ½ (K Fᵀ + F Kᵀ), F = 2C − K S
-    F = 2.0 * C - K @ S
-    # elementwise outer products (one fused pass over P, no n × n dot outputs)
-    KF = K[:, None, 0] * F[None, :, 0] + K[:, None, 1] * F[None, :, 1]
-    FK = F[:, None, 0] * K[None, :, 0] + F[:, None, 1] * K[None, :, 1]
+    # [Kᵀ; Fᵀ] = [S⁻¹; 2 I − S S⁻¹] Cᵀ (Fᵀ = 2 Cᵀ − S Kᵀ, S symmetric), one small product: XLA
+    # materialises it, where elementwise producers are fused into the O(n²) pass and recomputed
+    # for each of its elements
+    M = jnp.concatenate([Sinv, 2.0 * jnp.eye(2, dtype=dtype) - S @ Sinv], axis=0)
+    M = jnp.where(valid, M, jnp.zeros_like(M))  # K = F = 0: an exact no-op
+    KF4 = jnp.einsum("ij,jn->in", M, Ct)  # (4, n)
+    Kt, Ft = KF4[:2], KF4[2:]
+    new_mean = mean + (nu[0] * Kt[0] + nu[1] * Kt[1])
+    new_mean = new_mean.at[2].set(jnp.where(valid, geometry.wrap_angle(new_mean[2]), mean[2]))
+    # elementwise outer products (one fused pass over P, no n × n dot outputs); with K = F = 0
+    # (valid False) P − ½ (0 + 0) is P bit for bit
+    KF = Kt[0][:, None] * Ft[0][None, :] + Kt[1][:, None] * Ft[1][None, :]
+    FK = Ft[0][:, None] * Kt[0][None, :] + Ft[1][:, None] * Kt[1][None, :]
     new_P = P - 0.5 * (KF + FK)
-    new_P = jnp.where(valid, new_P, P)
     nis = nu @ Sinv @ nu
     ll = -0.5 * (nis + jnp.log(det) + jnp.asarray(2 * math.log(2.0 * math.pi), dtype))
     zero = jnp.zeros((), dtype)
@@ -241,6 +256,19 @@ def slam_update(
     return eqx.tree_at(lambda s: (s.mean, s.cov), state, (new_mean, new_P)), info
 
 
+def _init_terms(mean, P, z, slot, R):
+    """The new landmark's mean ``m = g(x, z)`` and covariance rows ``[P_m·]`` ``(2, n)`` (the
+    block ``P_mm`` at its own columns) of :func:`add_landmark`."""
+    i0 = 3 + 2 * slot
+    x = mean[:3]
+    m = models.inverse_range_bearing(x, z)
+    Gx, Gz = jax.jacfwd(models.inverse_range_bearing, argnums=(0, 1))(x, z)
+    rows = _small_matmul(Gx, P[:3])  # (2, n): P_m· = G_x P_x·
+    Pmm = _symmetrize(_small_matmul(rows[:, :3], Gx.T) + _small_matmul(_small_matmul(Gz, R), Gz.T))
+    zero = jnp.zeros_like(i0)
+    return jax.lax.dynamic_update_slice(rows, Pmm, (zero, i0)), m
+
+
 def add_landmark(
     state: EkfSlamState,
     z: Float[ArrayLike, "2"],
@@ -256,7 +284,7 @@ def add_landmark(
     (``jax.jacfwd``): ``P_mm = G_x P_xx G_xᵀ + G_z R G_zᵀ``, ``P_m· = G_x P_x·`` (the cross
     covariances with the pose and every initialised landmark), never an isotropic prior. The
     measurement is used up by the initialisation (it adds no likelihood term). ``O(n)``
-    arithmetic; the two rows and columns are written by one elementwise select over ``P``.
+    arithmetic: the two rows and columns are written in place.
 
     ``valid = False`` is an exact no-op. Static arguments: none.
     """
@@ -266,23 +294,22 @@ def add_landmark(
     dtype = mean.dtype
     slot = _clip_slot(slot, state.seen.shape[0])
     i0 = 3 + 2 * slot
-    z = jnp.where(valid, z, jnp.array([1.0, 0.0], dtype))
-    x = mean[:3]
-    m = models.inverse_range_bearing(x, z)
-    Gx, Gz = jax.jacfwd(models.inverse_range_bearing, argnums=(0, 1))(x, z)
-    rows = Gx @ P[:3, :]  # (2, n): P_m· = G_x P_x·
-    Pmm = _symmetrize(Gx @ P[:3, :3] @ Gx.T + Gz @ R @ Gz.T)
+    z = jnp.where(valid, z, jnp.array([1.0, 0.0], dtype))  # no NaN in a masked-off branch
+    # the new landmark's terms behind a cond on small outputs only (P is written below, outside
+    # it: a cond returning P would copy it); under vmap with a batched mask both branches run
+    rows, m = jax.lax.cond(
+        valid,
+        lambda: _init_terms(mean, P, z, slot, R),
+        lambda: (jnp.zeros((2, P.shape[0]), dtype), jnp.zeros((2,), dtype)),
+    )
     zero = jnp.zeros_like(i0)
-    rows = jax.lax.dynamic_update_slice(rows, Pmm, (zero, i0))
+    # rows then columns i0, i0 + 1, written in place (O(n)); the 2 × 2 block is Pmm both times.
+    # The old columns are read after the row write (where they are needed, valid is False and
+    # the rows were written back unchanged): reading the input P there would force a copy of P.
     old_rows = jax.lax.dynamic_slice_in_dim(P, i0, 2, axis=0)
-    rows = jnp.where(valid, rows, old_rows)
-    # write rows/columns i0, i0 + 1 as one elementwise select over P (no in-place update, so
-    # no defensive copy of P where this runs inside a lax.cond)
-    r = jnp.arange(P.shape[0], dtype=i0.dtype)
-    r0, r1 = (r == i0)[:, None], (r == i0 + 1)[:, None]
-    c0, c1 = (r == i0)[None, :], (r == i0 + 1)[None, :]
-    P = jnp.where(r0, rows[None, 0], jnp.where(r1, rows[None, 1], P))
-    P = jnp.where(c0, rows[0][:, None], jnp.where(c1, rows[1][:, None], P))
+    P = jax.lax.dynamic_update_slice(P, jnp.where(valid, rows, old_rows), (i0, zero))
+    old_cols = jax.lax.dynamic_slice_in_dim(P, i0, 2, axis=1)
+    P = jax.lax.dynamic_update_slice(P, jnp.where(valid, rows.T, old_cols), (zero, i0))
     new_m = jnp.where(valid, m, _landmark(mean, slot))
     mean = jax.lax.dynamic_update_slice(mean, new_m, (i0,))
     seen = state.seen.at[slot].set(state.seen[slot] | valid)
@@ -320,26 +347,13 @@ def _mahalanobis_all(state: EkfSlamState, z: Array, R: Array):
 
 def _process(state, z, slot, do_update, do_init, source_id, R):
     """Apply one measurement as an update of ``slot`` (``do_update``) or as the initialisation of
-    ``slot`` (``do_init``; never both), else nothing. A ``lax.cond``: one run executes only the
-    branch it needs (under ``vmap`` with a batched predicate both run and are selected)."""
-    dtype = state.mean.dtype
-
-    def upd(s):
-        return slam_update(s, z, slot, R, valid=do_update)
-
-    def ini(s):
-        s2 = add_landmark(s, z, slot, R, valid=do_init, source_id=source_id)
-        zero = jnp.zeros((), dtype)
-        info = UpdateInfo(
-            innovation=jnp.zeros((2,), dtype),
-            S=R.astype(dtype),
-            nis=zero,
-            log_likelihood=zero,
-            valid=jnp.zeros((), bool),
-        )
-        return s2, info
-
-    return jax.lax.cond(do_init, ini, upd, state)
+    ``slot`` (``do_init``; never both), else nothing. Both are applied with their masks, no
+    ``lax.cond`` over the state: the masked-off initialisation costs O(n) and the masked-off
+    update one pass over ``P``, while a ``cond`` returning ``P`` copied it out of its branch at
+    every measurement (and under ``vmap`` with a batched predicate ran both branches and then
+    selected between two copies of ``P``)."""
+    s = add_landmark(state, z, slot, R, valid=do_init, source_id=source_id)
+    return slam_update(s, z, slot, R, valid=do_update)
 
 
 def _first_free(seen: Array) -> tuple[Array, Array]:
@@ -456,10 +470,10 @@ def run_ekf_slam(
     Differentiable (``jax.grad`` of ``total_log_likelihood``) in ``initial``, ``controls``,
     ``Q``, ``z`` and ``R`` for fixed association decisions (the decisions pass no gradient).
 
-    Cost per measurement: one O(n²) pass over ``P`` for an update (:func:`slam_update`), an O(n)
-    row/column write plus one select pass for an initialisation (:func:`add_landmark`), chosen by
-    a ``lax.cond`` (a single run executes one branch; under ``vmap`` both run and are selected),
-    and O(n) for the prediction (:func:`slam_predict`).
+    Cost per measurement: one O(n²) pass over ``P`` for the (masked) update
+    (:func:`slam_update`) and O(n) in-place row/column writes for the (masked) initialisation
+    (:func:`add_landmark`; its Jacobians and rows behind a ``lax.cond`` with small outputs), no
+    ``lax.cond`` over ``P``; O(n) for the prediction (:func:`slam_predict`).
 
     Static arguments: ``motion_fn``, ``max_landmarks``, ``association``, ``max_jcbb_nodes``;
     shapes. Batch over Monte Carlo runs: ``jax.vmap(lambda r: run_ekf_slam(f, b0, r.odometry,
