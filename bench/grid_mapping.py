@@ -8,10 +8,11 @@ Both in float64 on GMapping's corrected poses; the two maps are compared cell by
 Run: ``python -m bench.grid_mapping [--scans 910] [--resolution 0.05] [--usable-range 30]``.
 Writes ``bench/results/grid_mapping.json``. Needs ``JAXSLAM_DATA`` (the shared datasets folder).
 
-Latest (2-core CPU shared with other jobs, load ~9, float64): 910 scans x 180 beams, 5 cm,
-usable range 30 m, grid 1721 x 1716, 1201 samples per beam: jaxslam 14.7 s steady (16 ms/scan),
-NumPy 17.5 s (19 ms/scan); the two maps agree to 2.7e-15 in every cell. The compile time came
-out as 0 (first call no slower than the median under the load): rerun on a quiet machine.
+Latest (2026-12-18, 2-core CPU in a slow phase: the NumPy baseline took 9.1 s where a quiet run
+took 3.2 s; float64): 910 scans x 180 beams, 5 cm, usable range 30 m, grid 1721 x 1716: jaxslam
+5.43 s steady (6 ms/scan; compile 2.6 s), NumPy 9.11 s in the same run; the maps agree to 3.6e-15
+in every cell. (jaxslam maps with :func:`jaxslam.grid.integrate_scans`: the samples of all beams
+end to end, 16,384 at a time, instead of 1201 per beam.)
 """
 
 from __future__ import annotations
