@@ -16,12 +16,15 @@ Accuracy: each copy's final F vs gtsam's on the same copy.
 Run: ``python -m bench.posegraph_batch [--graphs FR079_P_toro.g2o,CSAIL_P_toro.g2o] [--batch 64]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph_batch.json``.
 
-Latest (2-core CPU under a load average of ~20 from other jobs, so the absolute times are ~10-30x
-a quiet machine's; the ratio is measured side by side in one process), 64 copies, float64:
-FR079 gtsam 11.4 s sequential vs jaxslam vmap 10.8 s (1.1x; compile 32 s), CSAIL 21.9 s vs
-7.8 s (2.8x; compile 22 s); 64/64 converged, per-copy F equal to gtsam's to 2.5e-8 (FR079) and
-2.7e-7 (CSAIL) relative (both stop at their own 1e-5 decrease tests). Goal ≥ 10x: not reached.
-Where the time goes (FR079, per LM iteration for the whole batch): the host's batched
+Latest (2026-12-18, 2-core CPU, no other jobs; the ratio is measured side by side in one
+process), 64 copies, float64: FR079 gtsam 6.61 s sequential vs jaxslam vmap 2.39 s (2.8x;
+compile 6.2 s), CSAIL 6.29 s vs 2.70 s (2.3x; compile 4.6 s); 64/64 converged, per-copy F equal
+to gtsam's to 2.5e-8 (FR079) and 2.7e-7 (CSAIL) relative (both stop at their own 1e-5 decrease
+tests). Goal >= 10x: not reached. (An earlier run under a load average of ~20 gave 1.1x / 2.8x.)
+The host's batched block Cholesky of the 64 FR079 systems takes ~0.3 s per solve (of which the
+factorisation ~40 %, the triangular solves ~20 %, the backward-error check ~20 %); NumPy's
+einsum on the (blocks, 3, 3, 64) arrays is not the bottleneck (explicit broadcast products
+timed the same). Where the time goes (FR079, per LM iteration for the whole batch): the host's batched
 factorisation ~0.25 s, triangular solves ~0.1 s, the backward-error check ~0.2 s, the JAX
 linearisation/assembly of 64 x 1217 edges the rest; the factorisation is memory-bound NumPy
 (gathers of (blocks, 3, 3, 64) arrays per elimination-tree level, 74 levels).
