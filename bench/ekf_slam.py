@@ -5,8 +5,8 @@ Anchor: filterpy 2.0 ``ExtendedKalmanFilter`` with dense ``F``/``Q``/``H`` from 
 Jacobians and the landmark augmentation done by hand (the usual recipe). jaxslam: structured
 O(n) prediction and O(n²) Joseph updates (one fused rank-2 pass over ``P`` per measurement,
 closed-form 2 × 2 innovation inverse; update and landmark initialisation both applied with
-masks, no ``lax.cond`` over ``P``) in a ``lax.scan``, jit, and ``vmap`` over runs. Both are checked to agree (final mean and covariance,
-float64, 1e-9).
+masks, no ``lax.cond`` over ``P``) in a ``lax.scan``, jit, and ``vmap`` over runs. Both are
+checked to agree (final mean and covariance, float64, 1e-9).
 
 The headline numbers come from ``--rounds`` interleaved rounds (each round: one filterpy run,
 then the jaxslam single run and the float64 and float32 batches, each compiled once beforehand);

@@ -24,10 +24,7 @@ tests). Goal >= 10x: not reached. (An earlier run under a load average of ~20 ga
 The host's batched block Cholesky of the 64 FR079 systems takes ~0.3 s per solve (of which the
 factorisation ~40 %, the triangular solves ~20 %, the backward-error check ~20 %); NumPy's
 einsum on the (blocks, 3, 3, 64) arrays is not the bottleneck (explicit broadcast products
-timed the same). Where the time goes (FR079, per LM iteration for the whole batch): the host's batched
-factorisation ~0.25 s, triangular solves ~0.1 s, the backward-error check ~0.2 s, the JAX
-linearisation/assembly of 64 x 1217 edges the rest; the factorisation is memory-bound NumPy
-(gathers of (blocks, 3, 3, 64) arrays per elimination-tree level, 74 levels).
+timed the same).
 """
 
 from __future__ import annotations
