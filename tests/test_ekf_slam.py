@@ -175,6 +175,19 @@ def test_masked_updates_and_initialisations_are_exact_noops():
     for a, b in zip(jax.tree.leaves(post), jax.tree.leaves(st)):
         np.testing.assert_array_equal(a, b)
 
+    # under vmap with a batched mask (the initialisation's cond becomes a select), a member
+    # masked off is still bit-identical and a member masked on equals the unbatched call (to
+    # rounding: XLA may fuse the batched arithmetic differently)
+    zs = jnp.stack([bad, jnp.array([3.0, 0.4])])
+    on = jnp.array([False, True])
+    both = jax.vmap(lambda z, v: add_landmark(st, z, jnp.int32(2), jnp.asarray(R0), valid=v))(
+        zs, on
+    )
+    one = add_landmark(st, zs[1], jnp.int32(2), jnp.asarray(R0), valid=True)
+    for a, b, c in zip(jax.tree.leaves(both), jax.tree.leaves(st), jax.tree.leaves(one)):
+        np.testing.assert_array_equal(a[0], b)
+        np.testing.assert_allclose(a[1], c, rtol=1e-12, atol=1e-15)
+
 
 # ----------------------------------------------------------------- whole runs (shared jit)
 
