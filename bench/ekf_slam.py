@@ -179,11 +179,12 @@ def main(argv=None):
         return run
 
     def compiled(fn, *a):
-        """Compile ahead, then one warm-up call; returns (callable, compile seconds)."""
+        """Trace and compile ahead (timed: the compile seconds), then one warm-up call."""
         t0 = time.perf_counter()
         c = jax.jit(fn).lower(*a).compile()
+        seconds = time.perf_counter() - t0
         jax.block_until_ready(c(*a))
-        return c, time.perf_counter() - t0
+        return c, seconds
 
     ids1 = jnp.asarray(p["ids"])
     odo64, z64 = jnp.asarray(p["odo"]), jnp.asarray(p["z"])

@@ -177,7 +177,8 @@ def _update_arrays(mean, P, z, slot, R, valid):
     """The arithmetic of :func:`slam_update` on bare arrays; returns ``(mean', P', info)``.
 
     Everything is computed on rows (``Cᵀ = H P``, ``Kᵀ``, ``Fᵀ`` are ``(2, n)``), so the final
-    O(n²) pass reads contiguous memory; the small products are written out elementwise."""
+    O(n²) pass reads contiguous memory; the small products are written out elementwise, except
+    ``[Kᵀ; Fᵀ]``, whose product XLA must materialise (see below)."""
     dtype = mean.dtype
     i0 = 3 + 2 * slot
     zhat, Hx, Hm = _predicted_measurement(mean, slot)
