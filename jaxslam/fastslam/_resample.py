@@ -109,15 +109,29 @@ def resample(
 
 
 def _resample_if(
-    particles: ParticleSet, allowed: Array, *, key: PRNGKey, threshold: float
+    particles: ParticleSet,
+    allowed: Array,
+    *,
+    key: PRNGKey,
+    threshold: float,
+    score_correction: bool = False,
 ) -> tuple[ParticleSet, Array]:
-    """:func:`resample`, and only where the boolean scalar ``allowed`` is true."""
+    """:func:`resample`, and only where the boolean scalar ``allowed`` is true.
+
+    ``score_correction``: the new log-weights are ``-log N + ℓ_a - stop_gradient(ℓ_a)`` (the
+    Ścibior–Wood term, exactly 0 in value; ``ℓ`` the normalised log-weights) instead of
+    ``-log N``, so that gradients of later weights carry the score of the ancestor choice."""
     n = particles.num_particles
     lw = particles.log_weights
     do = allowed & (effective_sample_size(lw) < threshold * n)
     idx = jnp.where(do, systematic_resample(lw, key=key), jnp.arange(n, dtype=jnp.int32))
     grids, trajectories = _permute_rows((particles.grids, particles.trajectories), idx)
     uniform = jnp.full_like(lw, -jnp.log(jnp.asarray(float(n), lw.dtype)))
+    if score_correction:
+        la = normalize_log_weights(lw)[idx]
+        # an ancestor has weight > 0, so ``la`` is finite; the guard keeps a NaN out regardless
+        la = jnp.where(jnp.isfinite(la), la, jnp.zeros_like(la))
+        uniform = uniform + (la - jax.lax.stop_gradient(la))
     out = ParticleSet(
         poses=particles.poses[idx],
         log_weights=jnp.where(do, uniform, lw),

@@ -104,11 +104,17 @@ class FastSlamParams(eqx.Module):
         match_between_updates: static; with update gating, also scan-match the particles at
             the scans in between (against their unchanged maps; no weighting, mapping or
             resampling there), so that every recorded pose is a matched one.
+        score_correction: static; at resampling, give each new particle the log-weight
+            ``-log N + ℓ_a - stop_gradient(ℓ_a)`` (``ℓ_a`` its ancestor's normalised
+            log-weight; Ścibior & Wood 2021) instead of ``-log N``. The values are the same
+            (the added term is exactly 0); only gradients differ: with it, ``jax.grad`` of
+            ``log Ẑ`` includes the score of the ancestor choices (see
+            :func:`jaxslam.fitting.fastslam_log_likelihood`). Default True.
 
     Static fields: ``spec``'s shape and resolution, ``num_iterations``, ``match_range``,
     ``max_distance``, ``resample_threshold``, ``scorer``, ``kernel_size``,
-    ``update_distance``, ``update_angle``, ``match_between_updates`` (and ``mapping``'s static
-    fields).
+    ``update_distance``, ``update_angle``, ``match_between_updates``, ``score_correction``
+    (and ``mapping``'s static fields).
     """
 
     spec: grid.GridSpec
@@ -132,6 +138,7 @@ class FastSlamParams(eqx.Module):
     update_distance: float = eqx.field(static=True, converter=float, default=0.0)
     update_angle: float = eqx.field(static=True, converter=float, default=0.0)
     match_between_updates: bool = eqx.field(static=True, default=False)
+    score_correction: bool = eqx.field(static=True, default=True)
 
     def __check_init__(self):
         if self.angles.ndim != 1 or self.angles.shape[0] < 1:
@@ -191,12 +198,18 @@ class StepInfo(eqx.Module):
         hits_outside: ``(N,)`` returns of the scan whose endpoint from ``x_i'`` is off the grid
             (lost by the mapping: the grid is too small; 0 on scans that were not mapped).
         updated: whether the scan was matched, weighted and mapped (see
-            ``FastSlamParams.update_distance``); on other scans ``log_likelihood`` is 0.
+            ``FastSlamParams.update_distance``); on other scans ``log_likelihood`` and
+            ``log_evidence`` are 0.
+        log_evidence: ``log Σ_i W_i exp(λ log p(z | x_i', m_i))`` with ``W`` the normalised
+            input weights and ``λ = likelihood_scale``: this scan's increment of the filter's
+            log-evidence estimate ``log Ẑ`` (summed over scans it is the log marginal likelihood
+            of the scans that :func:`jaxslam.fitting.fastslam_log_likelihood` differentiates).
     """
 
     n_eff: Float[Array, ""]
     resampled: Bool[Array, ""]
     log_likelihood: Float[Array, " num_particles"]
+    log_evidence: Float[Array, ""]
     hits_outside: Int[Array, " num_particles"]
     updated: Bool[Array, ""]
 
@@ -216,6 +229,8 @@ class FastSlamResult(eqx.Module):
             outside the grid at each scan (they are dropped by the mapping).
         fits: ``all(hits_outside == 0)``: no obstacle was lost off the map's border.
         updated: ``(T,)`` whether each scan was matched, weighted and mapped.
+        log_evidence: ``(T,)`` each scan's :attr:`StepInfo.log_evidence`; the sum is the
+            filter's estimate ``log Ẑ`` of ``log p(z_{1:T} | u_{1:T})``.
     """
 
     particles: ParticleSet
@@ -227,6 +242,7 @@ class FastSlamResult(eqx.Module):
     hits_outside: Int[Array, " num_scans"]
     fits: Bool[Array, ""]
     updated: Bool[Array, " num_scans"]
+    log_evidence: Float[Array, " num_scans"]
 
 
 def _hits_outside(
@@ -467,12 +483,16 @@ def step(
         )
     else:
         matched, loglik = propose(particles.grids, sampled)
-    lw = jnp.where(
+    unnorm = particles.log_weights + params.likelihood_scale.astype(dtype) * loglik
+    lw = jnp.where(do, normalize_log_weights(unnorm), particles.log_weights)
+    # log Ẑ_t − log Ẑ_{t−1} = log Σ_i W_i exp(λ l_i). The input weights' normaliser (0 for a
+    # normalised set) is subtracted as a constant: after a resampling with the score correction
+    # its gradient is not 0, and the Fisher-identity gradient (module docstring of
+    # jaxslam.fitting._fastslam) needs it.
+    log_evidence = jnp.where(
         do,
-        normalize_log_weights(
-            particles.log_weights + params.likelihood_scale.astype(dtype) * loglik
-        ),
-        particles.log_weights,
+        jax.nn.logsumexp(unnorm) - jax.lax.stop_gradient(jax.nn.logsumexp(particles.log_weights)),
+        jnp.zeros((), dtype),
     )
     # The maps are updated in place only if every read of the old maps is sequenced before the
     # update: the final likelihood is read independently of ``matched``, so the update is made
@@ -494,11 +514,18 @@ def step(
     n_eff = effective_sample_size(lw)
     outside = jax.vmap(lambda x: _hits_outside(spec, x, z, angles, params.mapping))(matched)
     outside = jnp.where(do, outside.astype(jnp.int32), 0)
-    out, did = _resample_if(mapped, do, key=k_resample, threshold=params.resample_threshold)
+    out, did = _resample_if(
+        mapped,
+        do,
+        key=k_resample,
+        threshold=params.resample_threshold,
+        score_correction=params.score_correction,
+    )
     info = StepInfo(
         n_eff=n_eff,
         resampled=did,
         log_likelihood=jnp.where(do, loglik, jnp.zeros_like(loglik)),
+        log_evidence=log_evidence,
         hits_outside=outside,
         updated=do,
     )
@@ -569,9 +596,12 @@ def _run(particles, odometry, scans, key, params):
     def body(p, xs):
         u, z, k = xs
         p, info = step(p, u, z, key=k, params=params)
-        return p, (info.n_eff, info.resampled, jnp.max(info.hits_outside), info.updated)
+        out = (info.n_eff, info.resampled, jnp.max(info.hits_outside), info.updated)
+        return p, out + (info.log_evidence,)
 
-    final, (n_eff, resampled, outside, upd) = jax.lax.scan(body, particles, (odometry, scans, keys))
+    final, (n_eff, resampled, outside, upd, log_ev) = jax.lax.scan(
+        body, particles, (odometry, scans, keys)
+    )
     m, traj, i = best_particle(final)
     return FastSlamResult(
         particles=final,
@@ -583,6 +613,7 @@ def _run(particles, odometry, scans, key, params):
         hits_outside=outside,
         fits=jnp.all(outside == 0),
         updated=upd,
+        log_evidence=log_ev,
     )
 
 

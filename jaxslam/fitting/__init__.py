@@ -1,5 +1,10 @@
 """Noise-parameter fitting by gradient descent through the estimators."""
 
+from ._fastslam import (
+    FastSlamLikelihood as FastSlamLikelihood,
+    fastslam_log_likelihood as fastslam_log_likelihood,
+    fastslam_nll as fastslam_nll,
+)
 from ._fit import (
     FitResult as FitResult,
     LocalizationNoise as LocalizationNoise,
@@ -28,6 +33,9 @@ __all__ = [
     "gradient_descent",
     "localization_nll",
     "minimise",
+    "FastSlamLikelihood",
+    "fastslam_log_likelihood",
+    "fastslam_nll",
     "ParticleLikelihood",
     "particle_log_likelihood",
     "particle_nll",
