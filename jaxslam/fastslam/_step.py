@@ -44,6 +44,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .. import geometry, grid, models
+from .._linalg import psd_factor
 from .._types import PRNGKey
 from ..grid._mapping import _integrate_scans
 from ..sim._checks import check_value, concrete
@@ -373,12 +374,6 @@ def local_distance_map(
     return D, local
 
 
-def _noise_factor(cov: Array) -> Array:
-    """``L`` with ``L Lᵀ = Q`` for a PSD ``Q`` (eigen-decomposition: also for singular ``Q``)."""
-    lam, V = jnp.linalg.eigh(0.5 * (cov + cov.T))
-    return V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
-
-
 def step(
     particles: ParticleSet,
     odometry_increment: Float[ArrayLike, "3"],
@@ -445,7 +440,7 @@ def step(
             f"(step_index {int(t0)}): make the set with a larger init_particles(..., num_scans=)"
         )
     k_motion, k_resample = jr.split(key)
-    L = _noise_factor(params.odometry_cov.astype(dtype))
+    L = psd_factor(params.odometry_cov.astype(dtype))
     w = jr.normal(k_motion, (n, 3), dtype) @ L.T
     srr, srt, s_tr, stt = (params.motion_noise[i].astype(dtype) for i in range(4))
     adx, ady, adt = jnp.abs(u[0]), jnp.abs(u[1]), jnp.abs(u[2])
@@ -485,10 +480,11 @@ def step(
         matched, loglik = propose(particles.grids, sampled)
     unnorm = particles.log_weights + params.likelihood_scale.astype(dtype) * loglik
     lw = jnp.where(do, normalize_log_weights(unnorm), particles.log_weights)
-    # log Ẑ_t − log Ẑ_{t−1} = log Σ_i W_i exp(λ l_i). The input weights' normaliser (0 for a
-    # normalised set) is subtracted as a constant: after a resampling with the score correction
-    # its gradient is not 0, and the Fisher-identity gradient (module docstring of
-    # jaxslam.fitting._fastslam) needs it.
+    # log Ẑ_t − log Ẑ_{t−1} = log Σ_i W_i exp(λ l_i). The input weights' normaliser (0 in
+    # value for a normalised set) is subtracted as a constant: after a resampling with the score
+    # correction its gradient is the mean of the ancestors' scores, and subtracting that would
+    # turn the Fisher-identity gradient (module docstring of jaxslam.fitting._fastslam) into
+    # something else.
     log_evidence = jnp.where(
         do,
         jax.nn.logsumexp(unnorm) - jax.lax.stop_gradient(jax.nn.logsumexp(particles.log_weights)),

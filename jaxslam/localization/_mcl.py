@@ -32,19 +32,10 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .. import grid, models
+from .._linalg import psd_factor
 from .._types import PRNGKey
 from ..fastslam import effective_sample_size, normalize_log_weights, systematic_resample
 from ..sim._checks import check_value, concrete
-
-
-def _noise_factor(cov: Array) -> Array:
-    """``L`` with ``L Lᵀ = Q`` for a PSD ``Q`` (eigen-decomposition: also for singular ``Q``).
-
-    The same factor as grid FastSLAM's private helper; kept here rather than imported from a
-    private module another package owns.
-    """
-    lam, V = jnp.linalg.eigh(0.5 * (cov + cov.T))
-    return V * jnp.sqrt(jnp.maximum(lam, 0.0))[None, :]
 
 
 def _arr(x) -> Array:
@@ -325,7 +316,7 @@ def gaussian_particles(
         ),
         "a finite symmetric positive semi-definite (3, 3) matrix",
     )
-    L = _noise_factor(cov)
+    L = psd_factor(cov)
     p = pose[None, :] + jr.normal(key, (n, 3), pose.dtype) @ L.T
     p = p.at[:, 2].set(jnp.arctan2(jnp.sin(p[:, 2]), jnp.cos(p[:, 2])))
     return _state(p)
@@ -459,7 +450,7 @@ def mcl_step(
     dtype = poses.dtype
     n = poses.shape[0]
     k_motion, k_resample, k_inject, k_uniform = jr.split(key, 4)
-    L = _noise_factor(params.odometry_cov.astype(dtype))
+    L = psd_factor(params.odometry_cov.astype(dtype))
     w = jr.normal(k_motion, (n, 3), dtype) @ L.T
     moved = jax.vmap(models.odometry_motion, in_axes=(0, None, 0))(poses, u, w)
     ll = jax.vmap(lambda x: observation_log_likelihood(known_map, x, z, params))(moved)
