@@ -90,11 +90,13 @@ def test_bad_arguments():
 
 SHARDED = textwrap.dedent(
     """
-    import dataclasses, sys
+    import dataclasses, json, sys
     import jax
     jax.config.update("jax_enable_x64", True)
     import jax.random as jr, numpy as np
     from jaxslam import filters, montecarlo as mc, sim
+    from jaxslam.cli._montecarlo import _split_cpu
+    _split_cpu(2)  # what --cpu-devices 2 does; importing jaxslam must not have started JAX
     assert len(jax.devices()) == 2, jax.devices()
     cfg = dataclasses.replace(sim.default_landmark_config(), num_steps=6)
     f = lambda k: mc.localization_run(cfg, k)
@@ -103,18 +105,26 @@ SHARDED = textwrap.dedent(
     two = mc.run_batch(f, keys, chunk_size=2)
     np.savez(sys.argv[1], one=np.asarray(one.nees), two=np.asarray(two.nees),
              rmse1=np.asarray(one.position_rmse), rmse2=np.asarray(two.position_rmse))
+    from jaxslam.cli import main  # the command with the option, in this process (JAX at 2)
+    out = sys.argv[1] + ".cli"
+    assert main(["montecarlo", "--runs", "4", "--steps", "5", "--cpu-devices", "2", "--json",
+                 "--out", out]) == 0
+    print("CLI", json.dumps(json.load(open(out + "/summary.json"))))
     """
 )
 
 
 @pytest.mark.slow
 def test_sharded_over_two_cpu_devices_equals_unsharded(tmp_path):
-    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
+    """In a fresh process, two host devices by ``jaxslam montecarlo``'s ``--cpu-devices`` helper
+    (XLA_FLAGS set after ``import jaxslam``, which must not start JAX's backend)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
     out = tmp_path / "res.npz"
     p = subprocess.run([sys.executable, "-c", SHARDED, str(out)], env=env, capture_output=True,
                        text=True, timeout=600)  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
+    cli = json.loads(p.stdout.split("CLI ", 1)[1])
+    assert cli["devices"] == 2 and cli["runs"] == 4 and cli["failures"] == 0
     r = np.load(out)
     assert r["one"].shape == (5, 6)
     # equal up to floating-point reassociation between the two compiled programs
@@ -226,3 +236,17 @@ def test_cli_montecarlo_float32(tmp_path, estimator, capsys):
         assert res["failures"] == 0 and res["association"] is None
     assert json.loads((tmp_path / "mc" / "summary.json").read_text())["runs"] == 16
     assert (tmp_path / "mc" / "nees.png").stat().st_size > 0
+
+
+def test_cli_cpu_devices_after_jax_started_is_a_usage_error(tmp_path, capsys):
+    """In this process JAX already runs on one CPU device: ``--cpu-devices 2`` cannot take effect,
+    so it is a usage error naming the option (not a silent single device), and XLA_FLAGS is left
+    as it was. The working path is in the sharding test above (a fresh process)."""
+    from jaxslam.cli import main
+
+    assert len(jax.devices("cpu")) == 1
+    flags = os.environ.get("XLA_FLAGS")
+    argv = ["montecarlo", "--runs", "4", "--steps", "5", "--cpu-devices", "2", "--json"]
+    assert main([*argv, "--out", str(tmp_path / "here")]) == 2
+    assert "--cpu-devices 2" in capsys.readouterr().err
+    assert os.environ.get("XLA_FLAGS") == flags

@@ -28,7 +28,38 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--motion", choices=("odometry", "velocity"), default="odometry",
                    help="motion model the filter uses (default: odometry increments)")  # fmt: skip
     p.add_argument("--float32", action="store_true", help="run in float32 instead of float64")
+    p.add_argument("--cpu-devices", type=int, default=None, metavar="K",
+                   help="split the CPU into K JAX devices and shard the runs over them (XLA's "
+                   "--xla_force_host_platform_device_count). On 2 cores, K = 2 gave 1.6-2.0x the "
+                   "EKF-SLAM throughput at 1,000-10,000 runs (bench/montecarlo.py). Only before "
+                   "JAX has started in the process")  # fmt: skip
     add_scenario_arguments(p)
+
+
+def _split_cpu(k: int) -> None:
+    """Ask XLA for ``k`` host devices; a usage error if JAX's CPU backend already runs with a
+    different count (the flag is read once, when the backend starts)."""
+    import os
+    import re
+
+    if k < 1:
+        raise UsageError(f"--cpu-devices must be >= 1, got {k}")
+    old = os.environ.get("XLA_FLAGS")
+    flags = re.sub(r"--xla_force_host_platform_device_count=\S*", "", old or "")
+    os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={k}".strip()
+    import jax
+
+    n = len(jax.devices("cpu"))
+    if n != k:
+        if old is None:  # leave the environment as it was (subprocesses inherit it)
+            del os.environ["XLA_FLAGS"]
+        else:
+            os.environ["XLA_FLAGS"] = old
+        raise UsageError(
+            f"--cpu-devices {k}: JAX's CPU backend had already started in this process with {n} "
+            f"device(s); start a new process, or set XLA_FLAGS=--xla_force_host_platform_device_"
+            f"count={k} before JAX starts"
+        )
 
 
 def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
@@ -40,6 +71,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         raise UsageError("--estimator ekfslam uses odometry increments (--motion odometry)")
     if args.chunk is not None and args.chunk < 1:
         raise UsageError(f"--chunk must be >= 1, got {args.chunk}")
+    if args.cpu_devices is not None:
+        _split_cpu(args.cpu_devices)
     import jax
 
     if args.float32:

@@ -121,8 +121,8 @@ class FastSlamParams(eqx.Module):
     spec: grid.GridSpec
     angles: Float[Array, " num_beams"] = eqx.field(converter=_arr)
     odometry_cov: Float[Array, "3 3"] = eqx.field(converter=_arr)
-    mapping: grid.MappingParams = grid.MappingParams()
-    likelihood: grid.LikelihoodFieldParams = grid.LikelihoodFieldParams()
+    mapping: grid.MappingParams = eqx.field(default_factory=grid.MappingParams)
+    likelihood: grid.LikelihoodFieldParams = eqx.field(default_factory=grid.LikelihoodFieldParams)
     match_step: Float[Array, "3"] = eqx.field(converter=_arr, default=(0.1, 0.1, 0.05))
     likelihood_scale: Float[Array, ""] = eqx.field(converter=_arr, default=1.0)
     occupied_threshold: Float[Array, ""] = eqx.field(converter=_arr, default=0.0)

@@ -172,7 +172,7 @@ class MclParams(eqx.Module):
 
     angles: Float[Array, " num_beams"] = eqx.field(converter=_arr)
     odometry_cov: Float[Array, "3 3"] = eqx.field(converter=_arr)
-    model: ObservationModel = grid.LikelihoodFieldParams()
+    model: ObservationModel = eqx.field(default_factory=grid.LikelihoodFieldParams)
     likelihood_scale: Float[Array, ""] = eqx.field(converter=_arr, default=1.0)
     alpha_slow: Float[Array, ""] = eqx.field(converter=_arr, default=0.001)
     alpha_fast: Float[Array, ""] = eqx.field(converter=_arr, default=0.1)
