@@ -1,5 +1,6 @@
 """Noise fitting by gradients through EKF localization: gradients, loss curve, recovery of the
-true noise from a 2.5x-off start on simulated data (after checking the filter is consistent)."""
+true noise from a 2.5x-off start on simulated data (after checking the filter is consistent); the
+state-error, true-state NLL and EKF-SLAM losses: gradients, values, where their minima lie."""
 
 import dataclasses
 
@@ -90,3 +91,63 @@ def test_recovers_true_noise_within_10_percent():
     rb = np.exp(np.asarray(res.params.log_sigma_measurement))
     np.testing.assert_allclose(odo, TRUE_ODO, rtol=0.10)
     np.testing.assert_allclose(rb, TRUE_RB, rtol=0.10)
+
+
+# ------------------------------------------------------- the other losses (state error, true-state
+# NLL, EKF-SLAM measurement NLL): gradients, values against independent formulas, and where each
+# loss puts its minimum
+
+
+@pytest.mark.parametrize(
+    "loss",
+    [fitting.localization_state_error, fitting.localization_true_state_nll, fitting.ekfslam_nll],
+    ids=["state_error", "true_state_nll", "ekfslam_nll"],
+)
+def test_other_losses_gradients_equal_finite_differences(runs12, loss):
+    runs = runs12
+    vg = jax.jit(jax.value_and_grad(loss))
+    _, g = vg(START, runs)
+    flat, unravel = jax.flatten_util.ravel_pytree(START)
+    gflat, _ = jax.flatten_util.ravel_pytree(g)
+    assert np.all(np.isfinite(gflat)) and np.any(np.abs(gflat) > 0)
+    eps = 1e-5
+    for k in range(flat.size):
+        e = jnp.zeros_like(flat).at[k].set(eps)
+        fd = (vg(unravel(flat + e), runs)[0] - vg(unravel(flat - e), runs)[0]) / (2 * eps)
+        np.testing.assert_allclose(gflat[k], fd, rtol=1e-5, atol=1e-7)
+
+
+def test_state_losses_against_scipy_and_where_they_are_smallest(runs12):
+    from scipy.stats import multivariate_normal
+
+    runs = runs12
+    true = fitting.LocalizationNoise.from_sigmas(TRUE_ODO, TRUE_RB)
+    mse = jax.jit(fitting.localization_state_error)
+    nll = jax.jit(fitting.localization_true_state_nll)
+    # values: the filter's output scored with NumPy / SciPy
+    b0 = filters.Gaussian(mean=runs.poses[0, 0], cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8])))
+    want_mse, want_nll = 0.0, 0.0
+    for r in range(runs.poses.shape[0]):
+        run = jax.tree_util.tree_map(lambda a: a[r], runs)
+        b0 = filters.Gaussian(mean=run.poses[0], cov=b0.cov)
+        f = filters.localize(
+            models.odometry_motion, b0, run.odometry, true.odometry_cov, run.z,
+            run.ids, run.valid, run.landmarks, true.measurement_cov,
+        ).filtered  # fmt: skip
+        mu, cov, x = np.asarray(f.mean[1:]), np.asarray(f.cov[1:]), np.asarray(run.poses[1:])
+        d = mu - x
+        d[:, 2] = np.angle(np.exp(1j * d[:, 2]))
+        want_mse += np.mean(np.sum(d**2, axis=1))
+        want_nll -= sum(multivariate_normal(np.zeros(3), c).logpdf(dt) for c, dt in zip(cov, d))
+    np.testing.assert_allclose(mse(true, runs), want_mse, rtol=1e-10)
+    np.testing.assert_allclose(nll(true, runs), want_nll, rtol=1e-10)
+    # The state error sees the ratio of motion to measurement noise, not the scale: START (both
+    # 2.5x) gives the truth's error to 1e-4 (only the fixed initial covariance breaks the
+    # invariance), a wrong ratio a larger one. The true-state NLL sees the scale: 2.5x too much
+    # and 2.5x too little noise are both worse than the truth.
+    m_true = float(mse(true, runs))
+    assert abs(float(mse(START, runs)) / m_true - 1.0) < 1e-4
+    skew = fitting.LocalizationNoise.from_sigmas(2.5 * TRUE_ODO, TRUE_RB / 2.5)
+    assert float(mse(skew, runs)) > 1.05 * m_true
+    low = fitting.LocalizationNoise.from_sigmas(TRUE_ODO / 2.5, TRUE_RB / 2.5)
+    assert float(nll(true, runs)) < min(float(nll(START, runs)), float(nll(low, runs)))

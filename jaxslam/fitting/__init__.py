@@ -8,8 +8,11 @@ from ._fastslam import (
 from ._fit import (
     FitResult as FitResult,
     LocalizationNoise as LocalizationNoise,
+    ekfslam_nll as ekfslam_nll,
     gradient_descent as gradient_descent,
     localization_nll as localization_nll,
+    localization_state_error as localization_state_error,
+    localization_true_state_nll as localization_true_state_nll,
     minimise as minimise,
 )
 from ._particle import (
@@ -32,6 +35,9 @@ __all__ = [
     "LocalizationNoise",
     "gradient_descent",
     "localization_nll",
+    "localization_state_error",
+    "localization_true_state_nll",
+    "ekfslam_nll",
     "minimise",
     "FastSlamLikelihood",
     "fastslam_log_likelihood",

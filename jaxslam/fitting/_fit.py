@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from .. import filters, models, sim
+from .. import filters, geometry, models, sim
 
 
 class LocalizationNoise(eqx.Module):
@@ -59,12 +59,84 @@ def localization_nll(params: LocalizationNoise, runs: sim.LandmarkRun) -> Float[
     """
 
     def one(run):
-        b0 = filters.Gaussian(
-            mean=run.poses[0], cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8], dtype=run.poses.dtype))
-        )
-        res = filters.localize(
-            models.odometry_motion, b0, run.odometry, params.odometry_cov,
-            run.z, run.ids, run.valid, run.landmarks, params.measurement_cov,
+        return -_localize(params, run).total_log_likelihood
+
+    return jnp.sum(jax.vmap(one)(runs))
+
+
+def _initial_belief(run: sim.LandmarkRun) -> filters.Gaussian:
+    return filters.Gaussian(
+        mean=run.poses[0], cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8], dtype=run.poses.dtype))
+    )
+
+
+def _localize(params: LocalizationNoise, run: sim.LandmarkRun):
+    return filters.localize(
+        models.odometry_motion, _initial_belief(run), run.odometry, params.odometry_cov,
+        run.z, run.ids, run.valid, run.landmarks, params.measurement_cov,
+    )  # fmt: skip
+
+
+def _pose_error(mean: Array, truth: Array) -> Array:
+    """``(x, y, wrapped θ)`` differences of filtered means and true poses, ``(T, 3)``."""
+    d = mean - truth
+    return d.at[:, 2].set(geometry.angle_diff(mean[:, 2], truth[:, 2]))
+
+
+def localization_state_error(params: LocalizationNoise, runs: sim.LandmarkRun) -> Float[Array, ""]:
+    """Mean squared error of EKF localization's filtered means against the true poses:
+    ``Σ_runs mean_t (|Δp_t|² + Δθ_t²)`` over steps ``1..T`` (metres², radians² added: a choice;
+    weight them yourself for another), with the noise ``params`` (as :func:`localization_nll`).
+
+    A loss on the estimates only: a common factor on both covariances barely changes the gains
+    (only through the fixed initial covariance), so this loss pins down the ratio of motion to
+    measurement noise, not their scale; :func:`localization_true_state_nll` and
+    :func:`localization_nll` do. Differentiable in ``params``.
+    """
+
+    def one(run):
+        d = _pose_error(_localize(params, run).filtered.mean[1:], run.poses[1:])
+        return jnp.mean(jnp.sum(d**2, axis=-1))
+
+    return jnp.sum(jax.vmap(one)(runs))
+
+
+def localization_true_state_nll(
+    params: LocalizationNoise, runs: sim.LandmarkRun
+) -> Float[Array, ""]:
+    """Negative log-likelihood of the true poses under EKF localization's filtered beliefs:
+    ``−Σ_runs Σ_{t=1..T} log N(x_t; μ_t, Σ_t)`` (heading difference wrapped), with the noise
+    ``params``. Penalises both error and over/under-confidence, so it sets the noise scale as
+    well as the ratio. Differentiable in ``params``.
+    """
+
+    def one(run):
+        f = _localize(params, run).filtered
+        d = _pose_error(f.mean[1:], run.poses[1:])
+        cov = f.cov[1:]
+        L = jnp.linalg.cholesky(cov)
+        y = jax.vmap(lambda Lt, dt: jax.scipy.linalg.solve_triangular(Lt, dt, lower=True))(L, d)
+        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+        return 0.5 * jnp.sum(jnp.sum(y**2, axis=-1) + logdet + 3.0 * jnp.log(2.0 * jnp.pi))
+
+    return jnp.sum(jax.vmap(one)(runs))
+
+
+def ekfslam_nll(params: LocalizationNoise, runs: sim.LandmarkRun) -> Float[Array, ""]:
+    """Negative log-likelihood of the measurements under EKF-SLAM with known data association
+    and the noise ``params`` (odometry increments and [range, bearing] σ's, as
+    :func:`localization_nll`): ``−Σ_runs Σ_t log N(ν; 0, S)`` of the updates. A landmark's first
+    sighting initialises it and is not scored (its predictive density is improper without a
+    prior on the map), so only re-sightings inform the fit. Slots: one per landmark of the run's
+    map (``runs.landmarks`` gives the count; the map itself is not used). Differentiable in
+    ``params``.
+    """
+
+    def one(run):
+        res = filters.run_ekf_slam(
+            models.odometry_motion, _initial_belief(run), run.odometry, params.odometry_cov,
+            run.z, run.ids, run.valid, params.measurement_cov,
+            max_landmarks=run.landmarks.shape[0],
         )  # fmt: skip
         return -res.total_log_likelihood
 
