@@ -193,11 +193,14 @@ print("wrote", plot.save(fig, os.path.join(OUT, "05_grid_fastslam.png")))
 # The `jaxslam fastslam` command's filter settings, written out here: GMapping's kernel score,
 # map updates after 0.5 m / 0.25 rad of odometry (matching also in between), motion-proportional
 # sampling noise, weights `l / (3 N)`, 25 hill-climbing iterations (0 for the odometry proposal),
-# float32 maps; but on this notebook's 10 cm grid with 10 m of usable range (the command maps
-# 30 m at 5 cm). Measured at full size (2026-12-18): scan-matched 0/5, 2/5, 2/5 successes with
-# 5, 10, 30 particles (relation error 0.10-0.17, 0.07-0.15, 0.095-0.112 m); odometry proposal
-# 0/5 at every count (0.17-0.27 m). The whole log with the command's settings (5 cm, 30 m) gives
-# 10/10 with 30 particles (0.058-0.079 m). A run succeeds when its relation error meets the
+# float32 maps, and the command's 5 cm cells with 30 m of usable range (smoke mode keeps this
+# notebook's 10 cm and 10 m). Measured at full size (2026-12-18, 600 scans, 5 seeds):
+# scan-matched 5/5, 5/5, 4/5 successes with 5, 10, 30 particles (relation error 0.065-0.086,
+# 0.054-0.080, 0.062-0.105 m: the one failure misses by 5 mm); odometry proposal 0/5 at every
+# count (0.16-0.25 m). With this notebook's 10 cm cells and 10 m of usable range instead (the
+# earlier version of this study), the scan-matched counts were 0/5, 2/5, 2/5. The whole log with
+# the command's settings gives 10/10 with 30 particles (0.058-0.079 m). A run succeeds when its
+# relation error meets the
 # issue's bound (0.10 m and 2°), measured as the issue and `bench/fastslam.py` do: over
 # consecutive reference scans only (the figures above use every pair of reference scans, which
 # weighs long-range drift). Seeds change the sampling noise and resampling. The study the issue
@@ -215,8 +218,13 @@ con_i, con_j = jnp.asarray(ref_index[:-1]), jnp.asarray(ref_index[1:])
 con_rel = jax.vmap(geometry.between)(jnp.asarray(ref_pose[:-1]), jnp.asarray(ref_pose[1:]))
 
 
-# the estimate leaves the raw odometry's extent: a grid 17 m beyond it, as bench/fastslam.py uses
-study_spec = grid.spec_from_poses(odo_pose, resolution=0.1, max_range=usable, margin=7.0)
+# The command's 5 cm cells and 30 m of usable range (smoke mode, and the simulated room: this
+# notebook's 10 cm and the first section's range). The estimate leaves the raw odometry's
+# extent: the grid reaches 7 m beyond the usable range around it, as in bench/fastslam.py.
+full = HAVE_DATA and not SMOKE
+study_res, study_usable = (0.05, 30.0) if full else (0.1, usable)
+study_spec = grid.spec_from_poses(odo_pose, resolution=study_res, max_range=study_usable,
+                                  margin=7.0)  # fmt: skip
 
 
 def gmapping_params(n, iterations):
@@ -224,7 +232,7 @@ def gmapping_params(n, iterations):
         spec=study_spec,
         angles=angles,
         odometry_cov=np.diag([0.01, 0.01, 0.005]) ** 2,
-        mapping=grid.MappingParams(max_range=r_max, usable_range=usable),
+        mapping=grid.MappingParams(max_range=r_max, usable_range=study_usable),
         num_iterations=iterations,
         match_range=15.0,
         match_step=(0.1, 0.1, 0.1),
@@ -260,6 +268,7 @@ fig, ax = plt.subplots(figsize=(6, 4))
 for label, _ in proposals:
     ax.plot(counts, [success[label, n] for n in counts], "o-", label=f"{label} proposal")
 ax.set_xscale("log")
+ax.minorticks_off()
 ax.set_xticks(counts, [str(n) for n in counts])
 ax.set_ylim(-0.05, 1.05)
 ax.set_xlabel("particles")
