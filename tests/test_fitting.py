@@ -125,11 +125,11 @@ def test_state_losses_against_scipy_and_where_they_are_smallest(runs12):
     mse = jax.jit(fitting.localization_state_error)
     nll = jax.jit(fitting.localization_true_state_nll)
     # values: the filter's output scored with NumPy / SciPy
-    b0 = filters.Gaussian(mean=runs.poses[0, 0], cov=jnp.diag(jnp.array([1e-6, 1e-6, 1e-8])))
+    cov0 = jnp.diag(jnp.array([1e-6, 1e-6, 1e-8]))  # the losses' initial belief covariance
     want_mse, want_nll = 0.0, 0.0
     for r in range(runs.poses.shape[0]):
         run = jax.tree_util.tree_map(lambda a: a[r], runs)
-        b0 = filters.Gaussian(mean=run.poses[0], cov=b0.cov)
+        b0 = filters.Gaussian(mean=run.poses[0], cov=cov0)
         f = filters.localize(
             models.odometry_motion, b0, run.odometry, true.odometry_cov, run.z,
             run.ids, run.valid, run.landmarks, true.measurement_cov,
