@@ -22,8 +22,9 @@ poses do not depend on ``σ_hit``; the hill climber's matched pose does, but onl
 comparisons of scores (it is piecewise constant in ``σ_hit``: derivative 0 almost everywhere,
 with jumps where a comparison flips), and the maps follow the poses. The ancestor indices and the
 ``N_eff`` test are discrete. So ``log Ẑ`` is piecewise smooth in ``σ_hit`` and ``jax.grad`` is
-the derivative of the smooth piece (plus the score terms): with ``resample_threshold = 0`` (no
-resampling) and a fixed key it equals a finite difference that crosses no jump.
+the derivative of the smooth piece plus the score terms. Without the score terms
+(``score_correction=False``, or no resampling) and with a fixed key it equals a finite difference
+that crosses no jump (``tests/test_fitting_fastslam.py`` checks this with resampling on).
 
 Only the ``"field"`` scorer: the ``"kernel"`` scorer's log-likelihood ``Σ_b −d_b²/σ_l`` is not a
 normalised density (it grows to 0 as ``σ_l → ∞``), so no likelihood can fit its ``σ_l``.
