@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from .. import filters, geometry, models, sim
+from .. import filters, geometry, metrics, models, sim
 
 
 class LocalizationNoise(eqx.Module):
@@ -112,12 +112,11 @@ def localization_true_state_nll(
 
     def one(run):
         f = _localize(params, run).filtered
-        d = _pose_error(f.mean[1:], run.poses[1:])
-        cov = f.cov[1:]
-        L = jnp.linalg.cholesky(cov)
-        y = jax.vmap(lambda Lt, dt: jax.scipy.linalg.solve_triangular(Lt, dt, lower=True))(L, d)
-        logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-        return 0.5 * jnp.sum(jnp.sum(y**2, axis=-1) + logdet + 3.0 * jnp.log(2.0 * jnp.pi))
+        mean, cov = f.mean[1:], f.cov[1:]
+        # metrics.nees: the wrapped Mahalanobis term, with its check of the covariance
+        maha = jax.vmap(metrics.nees)(run.poses[1:], mean, cov)
+        logdet = jnp.linalg.slogdet(cov)[1]
+        return 0.5 * jnp.sum(maha + logdet + 3.0 * jnp.log(2.0 * jnp.pi))
 
     return jnp.sum(jax.vmap(one)(runs))
 
