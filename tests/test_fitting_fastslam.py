@@ -49,12 +49,12 @@ def case():
     return run, params
 
 
-def _value_and_grad(run, params, n, odometry):
-    p0 = fastslam.init_particles(n, run.poses[0], SPEC, T)
+def _value_and_grad(run, params):
+    p0 = fastslam.init_particles(N, run.poses[0], SPEC, T)
 
     def f(ls):
         res = fitting.fastslam_log_likelihood(
-            ls, p0, odometry, run.scans, key=jr.key(0), params=params
+            ls, p0, run.odometry, run.scans, key=jr.key(0), params=params
         )
         return res.log_likelihood, res
 
@@ -87,7 +87,7 @@ def test_fastslam_sigma_hit_gradient_and_fit(case):
     # poses, maps and resampling decisions are piecewise constant in σ_hit, and a step of 1e-6
     # in log σ crosses none of their jumps here.
     plain = dataclasses.replace(params, score_correction=False)
-    vg = _value_and_grad(run, plain, N, run.odometry)
+    vg = _value_and_grad(run, plain)
     at = jnp.log(1.2 * SIGMA)
     (_, res0), g0 = vg(at)
     h = 1e-6
