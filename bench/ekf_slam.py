@@ -8,24 +8,39 @@ closed-form 2 × 2 innovation inverse; update and landmark initialisation both a
 masks, no ``lax.cond`` over ``P``) in a ``lax.scan``, jit, and ``vmap`` over runs. Both are
 checked to agree (final mean and covariance, float64, 1e-9).
 
-The headline numbers come from ``--rounds`` interleaved rounds (each round: one filterpy run,
-then the jaxslam single run and the float64 and float32 batches, each compiled once beforehand);
-each figure is the least wall time over the rounds (``steady_s``; the median is kept as
-``median_s``). On this shared, noisy machine the speed of a core drifts by up to 2x over
-minutes, so timing the anchor and jaxslam minutes apart moves the ratio by as much; interleaving
-exposes both to the same drift and the least time is the one least disturbed by it. Process CPU
-time (``cpu_steady_s``, least over the rounds) is recorded too: it is not disturbed by waiting
-for a core, but it counts every thread, and XLA runs the batch's O(n²) covariance pass on both
-cores (filterpy's small NumPy products run on one), so ``ratios_vs_filterpy_cpu`` is below the
-wall ratio for the batches.
+Batches: the whole ``--runs`` batch (default 1,000) in one compiled call, a ``vmap`` per chunk
+of ``--chunk`` runs (``lax.map``), on 1 CPU device and split evenly over 2 with ``jax.shard_map``
+(``--devices``; the process starts with ``--xla_force_host_platform_device_count=2``, and the
+single run and the 1-device batches run on the first device). Two devices are two streams of
+work on this machine's two cores: on one device XLA runs only the O(n²) covariance pass on both
+cores, every other kernel on one. filterpy, a Python loop of small NumPy products, runs on one
+core.
 
-Run: ``python -m bench.ekf_slam [--runs 1000] [--chunk 64] [--rounds 5] [--chunks 32 128 250]``.
-Writes ``bench/results/ekf_slam.json``. Latest numbers: see the JSON and the report of the run.
+The headline numbers come from ``--rounds`` interleaved rounds (each round: one filterpy run,
+then the jaxslam single run and every batch, each compiled once beforehand); each figure is the
+least wall time over the rounds (``steady_s``; the median is kept as ``median_s``). On this
+shared, noisy machine the speed of a core drifts by up to 3x between days and 2x over minutes
+(filterpy: 931 steps/s on 2026-12-18, 2,729 on 2026-12-20), so timing the anchor and jaxslam
+minutes apart moves the ratio by as much; interleaving exposes both to the same drift and the
+least time is the one least disturbed by it. Process CPU time (``cpu_steady_s``, least over the
+rounds) is recorded too: it is not disturbed by waiting for a core, but it counts every thread
+of the process, so ``ratios_vs_filterpy_cpu`` compares CPU time spent per step (one core for
+filterpy, both for the batches).
+
+Latest (2026-12-20, 2 cores; ratios of wall-clock throughput to filterpy's in the same process):
+one run 19.9x (goal 20x); 1,000 runs float64 43.5x on 1 device, 99.3x on 2 (goal 50x); float32
+57.3x / 124.5x (goal 100x); ids passed per run (a simulated Monte Carlo batch) float64 37.1x /
+70.1x, float32 43.9x / 115.1x. CPU-time ratios: one run 20.0x, 2-device batches 49.9x (float64)
+and 62.5x (float32). Compile 1.7 s (one run), 4.3-5.8 s (batches).
+
+Run: ``python -m bench.ekf_slam [--runs 1000] [--chunk 64] [--devices 1 2] [--rounds 5]
+[--chunks 32 128 250]``. Writes ``bench/results/ekf_slam.json``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -128,12 +143,24 @@ def main(argv=None):
     ap.add_argument("--runs", type=int, default=1000)
     ap.add_argument("--chunk", type=int, default=64)
     ap.add_argument("--chunks", type=int, nargs="*", default=[], help="extra chunk sizes to time")
+    ap.add_argument("--devices", type=int, nargs="+", default=[1, 2],
+                    help="CPU device counts to time the batches on (the largest is forced with "
+                    "--xla_force_host_platform_device_count)")  # fmt: skip
     ap.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds")
     ap.add_argument("--sweep", type=int, nargs="*", default=[20, 100, 400])
     ap.add_argument("--sweep-steps", type=int, default=100)
     args = ap.parse_args(argv)
 
+    max_dev = max(args.devices)
+    if min(args.devices) < 1:
+        ap.error("--devices must be >= 1")
+    if max_dev > 1:  # read once, when JAX's CPU backend starts: before the first jax call
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={max_dev}"
     import jax
+
+    if len(jax.devices()) < max_dev:
+        ap.error(f"asked for {max_dev} CPU devices, JAX has {len(jax.devices())}")
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
@@ -197,6 +224,7 @@ def main(argv=None):
     agree["ok_1e-9"] = agree["max_abs_mean_diff"] < 1e-9 and agree["max_abs_cov_diff"] < 1e-9
 
     N = args.runs
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     def batch_args(C, dt, ids_per_run):
         rng = np.random.default_rng(1)
@@ -205,24 +233,45 @@ def main(argv=None):
         ids_b = jnp.broadcast_to(ids1, (C, T, PER)) if ids_per_run else ids1
         return odo_b, z_b, ids_b
 
-    # (name, callable, args, runs per call); the batches share one measurement schedule (ids
-    # unbatched: the landmark-initialisation branch is skipped where no run needs it); the
-    # "ids_per_run" variants pass the same ids per run, as a Monte Carlo batch of simulated runs
-    # does, so that branch runs (masked) at every measurement
-    C0 = min(args.chunk, N)
-    cases = [("filterpy", None, None, 1), ("one_run", one, (odo64, z64, ids1), 1)]
+    def make_batch(dt, ids_per_run, nd):
+        """The whole batch of ``N`` runs: a vmap per chunk of ``--chunk`` runs (``lax.map``),
+        the runs split evenly over ``nd`` CPU devices with ``jax.shard_map`` (no collectives)."""
+        run = make_run(dt, L)
+
+        def local(odo, z, ids):
+            if ids_per_run:
+                return jax.lax.map(lambda r: run(*r), (odo, z, ids), batch_size=args.chunk)
+            return jax.lax.map(lambda r: run(*r, ids), (odo, z), batch_size=args.chunk)
+
+        a = batch_args(N, dt, ids_per_run)
+        if nd == 1:
+            return local, a
+        mesh = Mesh(np.array(jax.devices()[:nd]), ("runs",))
+        runs = PartitionSpec("runs")
+        specs = (runs, runs, runs if ids_per_run else PartitionSpec())
+        a = tuple(jax.device_put(x, NamedSharding(mesh, sp)) for x, sp in zip(a, specs))
+        fn = jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=runs, check_vma=False)
+        return fn, a
+
+    # (name, callable, args); the "ids_per_run" batches pass the same ids per run, as a Monte
+    # Carlo batch of simulated runs does, so the landmark-initialisation branch runs (masked) at
+    # every measurement; the others share one measurement schedule (ids unbatched: that branch is
+    # skipped where no run needs it)
+    if N % max_dev:
+        ap.error(f"--runs {N} must be a multiple of the device count {max_dev}")
+    cases = [("filterpy", None, None), ("one_run", one, (odo64, z64, ids1))]
     compile_s = {"one_run": one_compile}
     for name, dt in (("float64", jnp.float64), ("float32", jnp.float32)):
         for per_run in (False, True):
-            key = name + ("_ids_per_run" if per_run else "")
-            a = batch_args(C0, dt, per_run)
-            fn = jax.vmap(make_run(dt, L), in_axes=(0, 0, 0 if per_run else None))
-            c, compile_s[key] = compiled(fn, *a)
-            cases.append((key, c, a, C0))
+            for nd in sorted(set(args.devices)):
+                key = name + ("_ids_per_run" if per_run else "") + (f"_{nd}dev" if nd > 1 else "")
+                fn, a = make_batch(dt, per_run, nd)
+                c, compile_s[key] = compiled(fn, *a)
+                cases.append((key, c, a))
     wall = {k: [] for k, *_ in cases}
     cpu = {k: [] for k, *_ in cases}
     for _ in range(args.rounds):
-        for key, c, a, _n in cases:
+        for key, c, a in cases:
             t0, c0 = time.perf_counter(), time.process_time()
             if c is None:
                 filterpy_run(p, L)
@@ -242,17 +291,15 @@ def main(argv=None):
     fp = timing("filterpy")
     t_one = {**timing("one_run"), "compile_s": compile_s["one_run"]}
     batch = {}
-    for key, _c, _a, C in cases[2:]:
+    for key, _c, _a in cases[2:]:
         tm = {**timing(key), "compile_s": compile_s[key]}
-        chunks = -(-N // C)
-        total = tm["steady_s"] * chunks
         batch[key] = {
             **tm,
-            "runs": chunks * C,
-            "chunk": C,
-            "total_s": total,
-            "run_steps_per_s": chunks * C * T / total,
-            "cpu_run_steps_per_s": C * T / tm["cpu_steady_s"],
+            "runs": N,
+            "chunk": args.chunk,
+            "devices": int(key.split("_")[-1][:-3]) if key.endswith("dev") else 1,
+            "run_steps_per_s": N * T / tm["steady_s"],
+            "cpu_run_steps_per_s": N * T / tm["cpu_steady_s"],
         }
 
     chunk_sweep = {}  # extra chunk sizes, timed after the rounds (not interleaved)
@@ -305,15 +352,16 @@ def main(argv=None):
         "agreement_float64": agree,
         "ratios_vs_filterpy": {
             "one_run": (T / t_one["steady_s"]) / fp_sps,
-            "vmap_float64": batch["float64"]["run_steps_per_s"] / fp_sps,
-            "vmap_float32": batch["float32"]["run_steps_per_s"] / fp_sps,
-            "vmap_float64_ids_per_run": batch["float64_ids_per_run"]["run_steps_per_s"] / fp_sps,
-            "vmap_float32_ids_per_run": batch["float32_ids_per_run"]["run_steps_per_s"] / fp_sps,
+            **{"vmap_" + k: v["run_steps_per_s"] / fp_sps for k, v in batch.items()},
         },
+        # CPU time counts every thread of the process: filterpy runs on one core, the batches
+        # (XLA's threads, and one device per core) on both
         "ratios_vs_filterpy_cpu": {
             "one_run": fp["cpu_steady_s"] / t_one["cpu_steady_s"],
-            "vmap_float64": batch["float64"]["cpu_run_steps_per_s"] * fp["cpu_steady_s"] / T,
-            "vmap_float32": batch["float32"]["cpu_run_steps_per_s"] * fp["cpu_steady_s"] / T,
+            **{
+                "vmap_" + k: v["cpu_run_steps_per_s"] * fp["cpu_steady_s"] / T
+                for k, v in batch.items()
+            },
         },
         "vmap_chunk_sweep": chunk_sweep,
         "step_cost_vs_landmarks": sweep,
@@ -324,7 +372,10 @@ def main(argv=None):
         f"jaxslam 1 run   {T / t_one['steady_s']:10.0f} steps/s  compile {t_one['compile_s']:.2f} s"
     )
     for k, v in batch.items():
-        print(f"jaxslam vmap {k} {v['run_steps_per_s']:10.0f} run-steps/s (chunk {v['chunk']})")
+        print(
+            f"jaxslam vmap {k:26s} {v['run_steps_per_s']:10.0f} run-steps/s ({N} runs, chunk "
+            f"{v['chunk']}, {v['devices']} device(s), compile {v['compile_s']:.2f} s)"
+        )
     print("ratios", {k: round(v, 1) for k, v in result["ratios_vs_filterpy"].items()})
     print("ratios (cpu)", {k: round(v, 1) for k, v in result["ratios_vs_filterpy_cpu"].items()})
     for k, v in chunk_sweep.items():
