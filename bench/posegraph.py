@@ -3,30 +3,26 @@
 Protocol (/work/shared/reference/posegraph.md): start from the file's vertices, a prior on the
 first pose with variances (1e-6, 1e-6, 1e-8), default parameters (relative and absolute error
 decrease 1e-5; gtsam: multifrontal Cholesky, COLAMD; jaxslam: host SuperLU with a minimum-degree
-ordering computed once per pattern, ``linear="direct"``). F is reported without the prior. gtsam:
-median of 3 ``optimize()`` calls (graph and values built outside the timing). jaxslam: compile
-(first call minus steady) and the median of 3 steady calls of the one compiled solve, each
-ending in ``block_until_ready``; the block pattern is built once outside the timing.
+ordering computed once per pattern, ``linear="direct"``). F is reported without the prior.
+Timing: the graph, gtsam's values and the block pattern are built outside it; after the first
+calls (jaxslam's compile: its first call minus its median), ``--repeats`` interleaved rounds of
+one gtsam ``optimize()`` and one jaxslam solve per host backend, each ending in
+``block_until_ready``; each figure is the least wall time over the rounds (``steady_s``; the
+median is kept as ``median_s``), and the host factor cache is cleared before every call.
 
-Host factorisation: SciPy SuperLU (the default, ``jaxslam`` keys) and, when the optional
-``cholespy`` package (CHOLMOD) is importable, CHOLMOD as well (``jaxslam_cholespy`` keys), each
-selected with ``JAXSLAM_HOST_SOLVER`` in this one process.
+Host factorisation: SciPy SuperLU (``jaxslam`` keys) and, when the optional ``cholespy`` package
+(CHOLMOD; the ``fast`` extra) is importable, CHOLMOD as well (``jaxslam_cholespy`` keys), each
+selected with ``JAXSLAM_HOST_SOLVER`` in this one process. With ``cholespy`` installed, CHOLMOD
+is what ``graph.solve_sparse`` uses by default.
+
+Latest (2026-12-20, 2 cores, no other jobs, 5 interleaved rounds; ratio = jaxslam time / gtsam
+time): M3500 LM gtsam 208 ms vs SuperLU 149 ms (0.72) / CHOLMOD 151 ms (0.73), GN 208 vs 190
+(0.92) / 150 (0.72); city10000 LM 971 vs 1581 (1.63) / 930 (0.96), GN 861 vs 1579 (1.83) / 947
+(1.10); compile 2.3-3.2 s. Every final F equals gtsam's (68.95744, 255.9937) and the iteration
+counts match. The SuperLU and CHOLMOD rows differ only in the host factorisation.
 
 Run: ``python -m bench.posegraph [--graphs input_M3500_g2o.g2o,city10000.g2o]``. Needs
 JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph.json``.
-
-Latest (2-core CPU shared with ~6 other jobs, float64, steady state; ratio = jaxslam / gtsam):
-M3500 LM gtsam 244 ms (5 it) vs jaxslam 559 ms (5 it), ratio 2.3, compile 4.1 s; M3500 GN 284
-vs 377 ms (1.3), compile 4.3 s; city10000 LM 1740 vs 2135 ms (1.2), compile 3.5 s; city10000 GN
-1490 vs 2413 ms (1.6), compile 4.5 s. Every final F equals gtsam's (68.95744, 255.9937) and the
-iteration counts match.
-
-With the optional CHOLMOD backend (``cholespy`` 2.2.0 on PYTHONPATH, not installed in the
-project venv; machine under a load average of ~20, so absolute times are ~20-30x the quiet
-numbers, ratios side by side): city10000 LM gtsam 19.2 s | SuperLU 20.2 s (1.05) | CHOLMOD
-12.5 s (0.65); city10000 GN 14.3 s | 15.3 s (1.07) | 9.7 s (0.68); M3500 LM 2.74 s | 2.01 s
-(0.73) | 1.99 s (0.73); M3500 GN 3.82 s | 2.82 s (0.74) | 3.08 s (0.81). Same F and
-iterations with both backends.
 """
 
 from __future__ import annotations
@@ -34,6 +30,8 @@ from __future__ import annotations
 import argparse
 import os
 import pathlib
+import statistics
+import time
 
 import numpy as np
 
@@ -50,7 +48,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--graphs", default="input_M3500_g2o.g2o,city10000.g2o", type=str)
     ap.add_argument("--data", default=os.environ.get("JAXSLAM_DATA", ""))
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5, help="interleaved timing rounds")
     args = ap.parse_args(argv)
     if not args.data:
         ap.error("set JAXSLAM_DATA or pass --data (the shared datasets directory)")
@@ -60,7 +58,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import gtsam
 
-    from bench._common import time_jax, time_python, write_result
+    from bench._common import write_result
     from jaxslam import graph, io
 
     try:  # the optional CHOLMOD host backend (graph.sparse.solve_direct uses it if importable)
@@ -92,18 +90,34 @@ def main(argv=None):
                 ).optimize()
                 opt = gtsam.GaussNewtonOptimizer(with_prior, initial, gtsam.GaussNewtonParams())
             res = opt.optimize()
-            gt = {
-                "final_error": float(factors.error(res)),
-                "iterations": int(opt.iterations()),
-                **time_python(run_gtsam, repeats=args.repeats),
-            }
-            fn = lambda G, p, s=solver: graph.solve_sparse(G, p, solver=s, pattern=pattern)
+            gt = {"final_error": float(factors.error(res)), "iterations": int(opt.iterations())}
+            fn = jax.jit(lambda G, p, s=solver: graph.solve_sparse(G, p, solver=s, pattern=pattern))
+
+            def run_jax(backend):
+                os.environ["JAXSLAM_HOST_SOLVER"] = backend
+                pattern.host_direct()._last = None  # no factor reused across calls or backends
+                return jax.block_until_ready(fn(G, poses0))
+
+            # first calls (jaxslam's compiles; the first per backend is timed), then interleaved
+            # rounds: gtsam, then each backend, so that all are exposed to the same drift
+            t0 = time.perf_counter()
+            run_jax(backends[0])
+            first = time.perf_counter() - t0
+            run_gtsam()
+            wall = {k: [] for k in ["gtsam", *backends]}
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                run_gtsam()
+                wall["gtsam"].append(time.perf_counter() - t0)
+                for backend in backends:
+                    t0 = time.perf_counter()
+                    run_jax(backend)
+                    wall[backend].append(time.perf_counter() - t0)
+            tm = lambda k: {"steady_s": min(wall[k]), "median_s": statistics.median(wall[k])}
+            gt.update(tm("gtsam"))
             rec[solver] = {"gtsam": gt}
             for backend in backends:
-                os.environ["JAXSLAM_HOST_SOLVER"] = backend
-                pattern.host_direct()._last = None  # no factor reused across backends
-                t = time_jax(fn, G, poses0, repeats=args.repeats)
-                sol = fn(G, poses0)
+                sol = run_jax(backend)
                 js = {
                     "host_solver": backend,
                     "initial_error": float(sol.initial_error),
@@ -112,9 +126,10 @@ def main(argv=None):
                     "steps": int(sol.num_steps),
                     "converged": bool(sol.converged),
                     "status": int(sol.status),
-                    "compile_s": t["compile_s"],
-                    "steady_s": t["steady_s"],
+                    **tm(backend),
                 }
+                if backend == backends[0]:
+                    js["compile_s"] = max(first - js["median_s"], 0.0)
                 ratio = js["steady_s"] / gt["steady_s"]
                 key = "jaxslam" if backend == "superlu" else f"jaxslam_{backend}"
                 rec[solver][key] = js
@@ -124,8 +139,8 @@ def main(argv=None):
                     f"{name} {solver.upper()}: gtsam F {gt['final_error']:.7g} "
                     f"({gt['iterations']} it) {1e3 * gt['steady_s']:.0f} ms | jaxslam[{backend}]"
                     f" F {js['final_error']:.7g} ({js['iterations']} it, {js['steps']} steps, "
-                    f"converged {js['converged']}) {1e3 * js['steady_s']:.0f} ms, compile "
-                    f"{js['compile_s']:.2f} s | ratio {ratio:.2f}",
+                    f"converged {js['converged']}) {1e3 * js['steady_s']:.0f} ms | ratio "
+                    f"{ratio:.2f}",
                     flush=True,
                 )
         out[name] = rec
