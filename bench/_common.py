@@ -73,3 +73,32 @@ def write_result(name: str, result: dict[str, Any]) -> pathlib.Path:
     payload = {"benchmark": name, "environment": environment(), **result}
     path.write_text(json.dumps(payload, indent=2, sort_keys=True) + "\n")
     return path
+
+
+# the issue's figure for filterpy's EKF-SLAM loop on "this kind of machine" (#3): the reference
+# speed that absolute per-scan goals (#5) refer to
+REFERENCE_FILTERPY_STEPS_PER_S = 1700.0
+
+
+def speed_index(rounds: int = 3) -> float | None:
+    """This machine's speed now, as a fixed single-core workload: filterpy's 43-dim EKF-SLAM
+    loop of ``bench/ekf_slam.py`` (20 landmarks, 500 steps, 5 updates/step), steps per second,
+    least time of ``rounds`` runs; ``None`` without filterpy (the ``bench`` extra).
+
+    This shared machine's speed drifts ~3x between days; timing this next to an absolute
+    figure lets it be scaled to the reference machine (``REFERENCE_FILTERPY_STEPS_PER_S``):
+    ``t_reference ≈ t × speed_index() / 1700``. An estimate: a Python/NumPy loop and compiled
+    XLA code need not slow down by the same factor."""
+    try:
+        import filterpy  # noqa: F401
+    except ImportError:
+        return None
+    from bench.ekf_slam import filterpy_run, make_problem
+
+    p = make_problem(20, 500, 5)
+    best = float("inf")
+    for _ in range(rounds + 1):  # the first run pays imports and first calls
+        t0 = time.perf_counter()
+        filterpy_run(p, 20)
+        best = min(best, time.perf_counter() - t0)
+    return 500 / best

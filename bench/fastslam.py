@@ -17,6 +17,11 @@ Parts (each writes ``bench/results/fastslam*.json``):
   particles on the other ``--sizes`` (map side in metres): first call (compile + run) and the
   steady-state seconds per scan (median of ``--repeats`` further calls, ``_common.time_jax``).
   Known-pose mapping speed vs a NumPy baseline is ``bench/grid_mapping.py``.
+  Each row also records this machine's speed right before it, ``filterpy_steps_per_s``
+  (``bench._common.speed_index``: filterpy's EKF-SLAM loop of ``bench/ekf_slam.py``), and
+  ``ms_per_scan_reference``, the per-scan time scaled to the issue's reference machine (filterpy
+  1,700 steps/s): an estimate for the absolute goal (30 ms/scan) on a machine whose speed
+  drifts ~3x between days (2026-12-20: 14.3 ms/scan measured, ~31 ms scaled, 30 particles).
 - ``--study``: ``--seeds`` seeds x ``--study-particles`` x both proposals over the first
   ``--study-scans`` scans (default: the whole log); success = relation error (consecutive
   GMapping-matched scans, mean) <= 0.10 m and <= 2 deg.
@@ -118,7 +123,7 @@ def run_log(fr, spec, n, proposal, odom, inc, ranges, seed):
 def speed(args) -> dict:
     import jax.random as jr
 
-    from bench._common import time_jax, write_result
+    from bench._common import REFERENCE_FILTERPY_STEPS_PER_S, speed_index, time_jax, write_result
     from jaxslam import fastslam
 
     # Scans 100.. (the robot stands still for the first ~25); the grid is centred on scan 100.
@@ -135,6 +140,7 @@ def speed(args) -> dict:
             f = lambda: fastslam.run(
                 p0, inc, ranges, key=jr.key(0), params=params, check_extent=False
             )
+            fp = speed_index()  # the machine's speed right before the row (it drifts)
             t = time_jax(lambda: f().trajectory, repeats=args.repeats)
             upd = int(np.sum(np.asarray(f().updated)))
             row = dict(
@@ -149,13 +155,19 @@ def speed(args) -> dict:
                 ms_per_update=1000 * t["steady_s"] / max(upd, 1),
                 map_megabytes=n * spec.shape[0] * spec.shape[1] * 4 / 1e6,
                 grid_shape=list(spec.shape),
+                filterpy_steps_per_s=fp,
             )
+            if fp is not None:  # scaled to the reference machine (bench._common.speed_index)
+                row["ms_per_scan_reference"] = (
+                    row["ms_per_scan"] * fp / REFERENCE_FILTERPY_STEPS_PER_S
+                )
             print(row, flush=True)
             rows.append(row)
             out = dict(
                 resolution=args.resolution,
                 beams=int(ranges.shape[1]),
                 steady="median of --repeats calls after the first",
+                reference_filterpy_steps_per_s=REFERENCE_FILTERPY_STEPS_PER_S,
                 load_average=list(os.getloadavg()),
                 rows=rows,
             )
