@@ -113,12 +113,20 @@ def test_posegraph_with_landmarks_matches_gtsam(landmark_run, tmp_path, capsys):
     results = {}
     for init in ("odometry", "ekfslam"):
         out = tmp_path / init
-        rc = main(["posegraph", str(run), "--out", str(out), "--json", "--quiet", "--init", init])
+        quiet = ["--quiet"] if init == "ekfslam" else []
+        rc = main(["posegraph", str(run), "--out", str(out), "--json", "--init", init, *quiet])
         cap = capsys.readouterr()
         assert rc == 0, cap.err
         results[init] = res = _last_json(cap.out)
         assert res["landmarks"] > 0 and res["sightings"] > 0 and res["converged"]
         assert res["final_error"] < res["init_error"]
+        if not quiet:  # one stderr line per step of the joint solve, as for pose graphs
+            lines = cap.err.splitlines()
+            steps = [STEP.match(ln) for ln in lines if ln.startswith("posegraph: step ")]
+            assert steps and all(steps), cap.err
+            assert [int(m.group(1)) for m in steps] == list(range(1, res["steps"] + 1))
+            assert int(steps[-1].group(2)) == res["iterations"]
+            assert sum(m.group(6) == "accepted" for m in steps) == res["iterations"]
         back = io.read_g2o(out / "optimized.g2o")  # vertices + pose-pose edges
         assert back.num_poses == res["poses"] and back.num_landmarks == res["landmarks"]
     # gtsam: load2D graph, prior on the first pose as the solver's gauge, LM from the file start

@@ -247,10 +247,16 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
 
     def solve():
         return graph.solve_landmarks(G, poses0, lms0, solver=args.solver, linear=args.linear,
-                                     max_steps=args.max_steps, pattern=pattern)  # fmt: skip
+                                     max_steps=args.max_steps, pattern=pattern,
+                                     progress=_STEP_LOG)  # fmt: skip
 
+    # the first run (compile + solve) logs every step; the timed rerun is silent
     t0 = time.perf_counter()
-    jax.block_until_ready(solve())
+    _STEP_LOG.ctx = ctx
+    try:
+        jax.block_until_ready(solve())
+    finally:
+        _STEP_LOG.ctx = None
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
     sol = jax.block_until_ready(solve())

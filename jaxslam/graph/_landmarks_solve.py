@@ -17,13 +17,13 @@ system already eliminates landmarks where that pays.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 from .. import geometry
@@ -34,29 +34,15 @@ from ._landmarks import (
     _sighting_residual,
     landmark_error,
 )
+from ._lm import _LAMBDA_UPPER, _SUCCESS, SolveProgress, _progress_fn, gauss_newton_loop
 from ._residuals import _check_poses
 from ._solve import PRIOR_SIGMAS
 from ._sparse import (
     BlockPattern,
     BlockSparseMatrix,
     add_prior,
-    damp,
-    matvec,
     normal_equations,
-    solve_direct,
-    solve_pcg,
 )
-
-_SUCCESS = int(optx.RESULTS.successful._value)
-_MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
-_DIVERGED = int(optx.RESULTS.nonlinear_divergence._value)
-_SINGULAR = int(optx.RESULTS.singular._value)
-_NONFINITE = int(optx.RESULTS.nonfinite._value)
-
-#: gtsam's ``LevenbergMarquardtParams`` defaults.
-_LAMBDA_FACTOR = 10.0
-_LAMBDA_UPPER = 1e5
-_MIN_MODEL_FIDELITY = 1e-3
 
 
 class LandmarkSolution(eqx.Module):
@@ -206,19 +192,9 @@ def _cast(graph: LandmarkGraph, dt) -> LandmarkGraph:
     return jax.tree_util.tree_map(f, graph)
 
 
-class _State(eqx.Module):
-    X: Array
-    cost: Array
-    lam: Array
-    num_steps: Array
-    num_accepted: Array
-    done: Array
-    status: Array
-
-
 def _solve_impl(
     pattern, graph, poses0, landmarks0, max_steps, rtol, atol, prior_sigmas, lambda_initial,
-    *, solver, linear, pcg_rtol, pcg_max_steps,
+    *, solver, linear, pcg_rtol, pcg_max_steps, progress=None,
 ):  # fmt: skip
     dt = poses0.dtype
     c = lambda v: jnp.asarray(v, dt)
@@ -253,67 +229,18 @@ def _solve_impl(
         g = jnp.where(fixed[:, None] | (is_lm_node[:, None] & (np.arange(3) == 2)), c(0.0), g)
         return H, g
 
-    def linear_solve(A, b):
-        if linear == "direct":
-            sol = solve_direct(A, b)
-            return sol.x, sol.converged
-        sol = solve_pcg(A, b, rtol=pcg_rtol, max_steps=pcg_max_steps)
-        return sol.x, jnp.all(jnp.isfinite(sol.x))
-
     def retract(X, delta):
         poses = jax.vmap(_plus)(X[:P], delta[:P])
         return jnp.concatenate([poses, X[P:] + delta[P:]])
 
-    def body(s: _State) -> _State:
-        H, g = linearise(s.X)
-        A = damp(H, s.lam, mode="identity") if solver == "lm" else H
-        delta, ok = linear_solve(A, -g)
-        new = retract(s.X, delta)
-        new_cost = cost(new)
-        ok = ok & jnp.isfinite(new_cost)
-        actual = s.cost - new_cost
-        pred = -(jnp.sum(g * delta) + 0.5 * jnp.sum(delta * matvec(H, delta)))
-        tol = jnp.maximum(atol, rtol * s.cost)
-        negligible = ok & (jnp.abs(actual) <= tol) & (pred <= tol)
-        rho = actual / jnp.where(pred > 0, pred, c(1.0))
-        if solver == "lm":
-            accept = ok & (actual > 0) & ((pred <= 0) | (rho > _MIN_MODEL_FIDELITY))
-            lam = jnp.where(accept, s.lam / _LAMBDA_FACTOR, s.lam * _LAMBDA_FACTOR)
-            converged = (accept & (actual <= tol)) | (~accept & negligible)
-            gave_up = ~accept & ~converged & (lam > _LAMBDA_UPPER)
-            done = converged | gave_up
-            status = jnp.where(converged, _SUCCESS, _DIVERGED)
-        else:
-            accept = ok & (actual > 0)
-            lam = s.lam
-            converged = (accept & (actual <= tol)) | (~accept & negligible)
-            done = converged | ~accept
-            status = jnp.where(converged, _SUCCESS, jnp.where(ok, _DIVERGED, _SINGULAR))
-        return _State(
-            X=jnp.where(accept, new, s.X),
-            cost=jnp.where(accept, new_cost, s.cost),
-            lam=lam,
-            num_steps=s.num_steps + 1,
-            num_accepted=s.num_accepted + accept.astype(jnp.int32),
-            done=done,
-            status=jnp.where(done, status, _SUCCESS).astype(jnp.int32),
-        )
-
     X0 = _nodes(poses0, landmarks0)
-    cost0 = cost(X0)
-    finite0 = jnp.isfinite(cost0) & jnp.all(jnp.isfinite(X0))
-    init = _State(
-        X=X0,
-        cost=cost0,
-        lam=lambda_initial,
-        num_steps=jnp.zeros((), jnp.int32),
-        num_accepted=jnp.zeros((), jnp.int32),
-        done=~finite0,
-        status=jnp.where(finite0, _SUCCESS, _NONFINITE).astype(jnp.int32),
-    )
-    out = jax.lax.while_loop(lambda s: ~s.done & (s.num_steps < max_steps), body, init)
-    status = jnp.where(out.done, out.status, _MAX_STEPS).astype(jnp.int32)
-    poses, landmarks = split(out.X)
+    out = gauss_newton_loop(
+        cost, linearise, retract, X0, max_steps, rtol, atol, lambda_initial,
+        solver=solver, linear=linear, pcg_rtol=pcg_rtol, pcg_max_steps=pcg_max_steps,
+        progress=progress,
+    )  # fmt: skip
+    status = out.status
+    poses, landmarks = split(out.x)
     final = landmark_error(graph, poses, landmarks)
     return LandmarkSolution(
         poses=poses,
@@ -328,7 +255,8 @@ def _solve_impl(
 
 
 _solve_jit = jax.jit(
-    _solve_impl, static_argnames=("pattern", "solver", "linear", "pcg_rtol", "pcg_max_steps")
+    _solve_impl,
+    static_argnames=("pattern", "solver", "linear", "pcg_rtol", "pcg_max_steps", "progress"),
 )
 
 
@@ -351,6 +279,7 @@ def solve_landmarks(
     pcg_rtol: float | None = None,
     pcg_max_steps: int = 5000,
     pattern: BlockPattern | None = None,
+    progress: bool | Callable[[SolveProgress], None] = False,
 ) -> LandmarkSolution:
     """Minimise F over poses and landmarks by sparse Levenberg-Marquardt or Gauss-Newton.
 
@@ -378,8 +307,8 @@ def solve_landmarks(
     ``singular``, ``nonfinite``). Not differentiable (a while loop with host solves).
 
     Static (recompile on change): ``solver``, ``linear``, ``pcg_rtol``, ``pcg_max_steps``,
-    ``pattern`` and the shapes; ``max_steps``, ``rtol``, ``atol``, ``prior_sigmas`` and
-    ``lambda_initial`` are traced. Batch graphs sharing one topology with
+    ``pattern``, ``progress`` and the shapes; ``max_steps``, ``rtol``, ``atol``,
+    ``prior_sigmas`` and ``lambda_initial`` are traced. Batch graphs sharing one topology with
     ``jax.vmap(lambda g, p, l: solve_landmarks(g, p, l, pattern=pat))(graphs, poses0, lms0)``.
 
     Args:
@@ -395,6 +324,10 @@ def solve_landmarks(
         pcg_rtol, pcg_max_steps: CG tolerance and cap for ``linear="pcg"``.
         pattern: :func:`landmark_pattern` of ``graph``; ``None`` builds it (needs concrete
             indices).
+        progress: ``True`` prints one line per step on stderr
+            (:func:`jaxslam.graph.print_progress`); a callable receives a
+            :class:`jaxslam.graph.SolveProgress` per step (through ``jax.debug.callback``, in
+            order; static: a new callable recompiles). As :func:`solve_sparse`'s.
 
     Returns:
         A :class:`LandmarkSolution`.
@@ -469,4 +402,5 @@ def solve_landmarks(
         linear=linear,
         pcg_rtol=None if pcg_rtol is None else float(pcg_rtol),
         pcg_max_steps=int(pcg_max_steps),
+        progress=_progress_fn(progress),
     )

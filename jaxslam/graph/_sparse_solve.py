@@ -2,42 +2,33 @@
 
 from __future__ import annotations
 
-import sys
 from collections.abc import Callable
-from typing import Literal, NamedTuple
+from typing import Literal
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import geometry
 from ._graph import PoseGraph
+from ._lm import (  # noqa: F401  (SolveProgress and print_progress: re-exported here)
+    _LAMBDA_UPPER,
+    _SUCCESS,
+    SolveProgress,
+    _progress_fn,
+    gauss_newton_loop,
+    print_progress,
+)
 from ._residuals import _check_poses, error, robust_cost
 from ._robust import Robust
 from ._solve import PRIOR_SIGMAS, GraphSolution
 from ._sparse import (
     BlockPattern,
     add_prior,
-    damp,
-    matvec,
     normal_equations,
-    solve_direct,
-    solve_pcg,
 )
-
-_SUCCESS = int(optx.RESULTS.successful._value)
-_MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
-_DIVERGED = int(optx.RESULTS.nonlinear_divergence._value)
-_SINGULAR = int(optx.RESULTS.singular._value)
-_NONFINITE = int(optx.RESULTS.nonfinite._value)
-
-#: gtsam's ``LevenbergMarquardtParams`` defaults used here.
-_LAMBDA_FACTOR = 10.0
-_LAMBDA_UPPER = 1e5
-_MIN_MODEL_FIDELITY = 1e-3
 
 
 def _edge_residual(x_i, x_j, z, L):
@@ -47,64 +38,6 @@ def _edge_residual(x_i, x_j, z, L):
 
 _edge_jacobians = jax.vmap(jax.jacfwd(_edge_residual, argnums=(0, 1)))
 _edge_residuals = jax.vmap(_edge_residual)
-
-
-class SolveProgress(NamedTuple):
-    """One step of :func:`solve_sparse`, as passed to its ``progress`` callback (host values).
-
-    Fields:
-        step: 1-based count of linear solves so far (accepted and rejected steps).
-        iteration: accepted steps so far, this one included (gtsam's iterations).
-        cost: the minimised objective after this step's decision (F, or the robust cost with
-            ``robust``, plus the gauge prior's ½‖W·Logmap‖²).
-        trial_cost: the objective at this step's trial point (``inf``/``nan`` if it failed).
-        lam: the LM damping λ this step was solved with (0 for GN).
-        accepted: whether the step was accepted.
-    """
-
-    step: int
-    iteration: int
-    cost: float
-    trial_cost: float
-    lam: float
-    accepted: bool
-
-
-def print_progress(p: SolveProgress, file=None) -> None:
-    """The default ``progress=True`` printer: one line per step on ``file`` (stderr)."""
-    mark = "accepted" if p.accepted else "rejected"
-    print(
-        f"step {p.step:3d}  iteration {p.iteration:3d}  cost {p.cost:.10g}  "
-        f"trial {p.trial_cost:.10g}  lambda {p.lam:.3g}  {mark}",
-        file=sys.stderr if file is None else file,
-        flush=True,
-    )
-
-
-def _progress_host(fn):
-    def cb(step, iteration, cost, trial, lam, accepted):
-        fn(
-            SolveProgress(
-                step=int(step),
-                iteration=int(iteration),
-                cost=float(cost),
-                trial_cost=float(trial),
-                lam=float(lam),
-                accepted=bool(accepted),
-            )
-        )
-
-    return cb
-
-
-class _State(eqx.Module):
-    poses: Array
-    cost: Array  # F plus the prior term, at ``poses``
-    lam: Array
-    num_steps: Array
-    num_accepted: Array
-    done: Array
-    status: Array
 
 
 def _solve_impl(
@@ -166,81 +99,19 @@ def _solve_impl(
         g = jnp.where(pad[:, None], c(0.0), g)
         return H, g
 
-    def linear_solve(A, b):
-        if linear == "direct":
-            sol = solve_direct(A, b)
-            return sol.x, sol.converged
-        sol = solve_pcg(A, b, rtol=pcg_rtol, max_steps=pcg_max_steps)
-        # an inexact CG step is still a descent direction; the accept test guards it
-        return sol.x, jnp.all(jnp.isfinite(sol.x))
-
     def retract(poses, delta):
         new = poses + delta
         return new.at[:, 2].set(geometry.wrap_angle(new[:, 2]))
 
-    def body(s: _State) -> _State:
-        H, g = linearise(s.poses)
-        A = damp(H, s.lam, mode="identity") if solver == "lm" else H
-        delta, ok = linear_solve(A, -g)
-        new = retract(s.poses, delta)
-        new_cost = cost(new)
-        ok = ok & jnp.isfinite(new_cost)
-        actual = s.cost - new_cost
-        # decrease of the undamped linear model: -(gᵀδ + ½ δᵀHδ)
-        pred = -(jnp.sum(g * delta) + 0.5 * jnp.sum(delta * matvec(H, delta)))
-        tol = jnp.maximum(atol, rtol * s.cost)
-        negligible = ok & (jnp.abs(actual) <= tol) & (pred <= tol)
-        rho = actual / jnp.where(pred > 0, pred, c(1.0))
-        if solver == "lm":
-            accept = ok & (actual > 0) & ((pred <= 0) | (rho > _MIN_MODEL_FIDELITY))
-            lam = jnp.where(accept, s.lam / _LAMBDA_FACTOR, s.lam * _LAMBDA_FACTOR)
-            converged = (accept & (actual <= tol)) | (~accept & negligible)
-            gave_up = ~accept & ~converged & (lam > _LAMBDA_UPPER)
-            done = converged | gave_up
-            status = jnp.where(converged, _SUCCESS, _DIVERGED)
-        else:
-            accept = ok & (actual > 0)
-            lam = s.lam
-            converged = (accept & (actual <= tol)) | (~accept & negligible)
-            done = converged | ~accept
-            status = jnp.where(converged, _SUCCESS, jnp.where(ok, _DIVERGED, _SINGULAR))
-        if progress is not None:
-            jax.debug.callback(
-                _progress_host(progress),
-                s.num_steps + 1,
-                s.num_accepted + accept.astype(jnp.int32),
-                jnp.where(accept, new_cost, s.cost),
-                new_cost,
-                s.lam if solver == "lm" else jnp.zeros_like(s.lam),
-                accept,
-                ordered=True,
-            )
-        return _State(
-            poses=jnp.where(accept, new, s.poses),
-            cost=jnp.where(accept, new_cost, s.cost),
-            lam=lam,
-            num_steps=s.num_steps + 1,
-            num_accepted=s.num_accepted + accept.astype(jnp.int32),
-            done=done,
-            status=jnp.where(done, status, _SUCCESS).astype(jnp.int32),
-        )
-
-    cost0 = cost(poses0)
-    finite0 = jnp.isfinite(cost0) & jnp.all(jnp.isfinite(poses0))
-    init = _State(
-        poses=poses0,
-        cost=cost0,
-        lam=lambda_initial,
-        num_steps=jnp.zeros((), jnp.int32),
-        num_accepted=jnp.zeros((), jnp.int32),
-        done=~finite0,
-        status=jnp.where(finite0, _SUCCESS, _NONFINITE).astype(jnp.int32),
-    )
-    out = jax.lax.while_loop(lambda s: ~s.done & (s.num_steps < max_steps), body, init)
-    status = jnp.where(out.done, out.status, _MAX_STEPS).astype(jnp.int32)
-    final = error(graph, out.poses)
+    out = gauss_newton_loop(
+        cost, linearise, retract, poses0, max_steps, rtol, atol, lambda_initial,
+        solver=solver, linear=linear, pcg_rtol=pcg_rtol, pcg_max_steps=pcg_max_steps,
+        progress=progress,
+    )  # fmt: skip
+    poses, status = out.x, out.status
+    final = error(graph, poses)
     return GraphSolution(
-        poses=out.poses,
+        poses=poses,
         initial_error=error(graph, poses0),
         final_error=final,
         num_steps=out.num_steps,
@@ -248,7 +119,7 @@ def _solve_impl(
         status=status,
         converged=(status == _SUCCESS) & jnp.isfinite(final),
         initial_robust_cost=robust_cost(graph, poses0, robust),
-        final_robust_cost=robust_cost(graph, out.poses, robust),
+        final_robust_cost=robust_cost(graph, poses, robust),
     )
 
 
@@ -387,14 +258,7 @@ def solve_sparse(
         raise ValueError(f"prior_sigmas: expected three positive values, got {prior_sigmas}")
     if robust is not None and not isinstance(robust, Robust):
         raise TypeError(f"robust: expected a graph.Robust or None, got {type(robust).__name__}")
-    if progress is True:
-        progress_fn = print_progress
-    elif progress is False or progress is None:
-        progress_fn = None
-    elif callable(progress):
-        progress_fn = progress
-    else:
-        raise TypeError(f"progress: expected a bool or a callable, got {type(progress).__name__}")
+    progress_fn = _progress_fn(progress)
     if pattern is None:
         if _is_traced(graph.i) or _is_traced(graph.j):
             raise ValueError(
