@@ -145,12 +145,20 @@ def test_posegraph_with_landmarks_matches_gtsam(landmark_run, tmp_path, capsys):
         assert results[init]["final_error"] == pytest.approx(f_gtsam, rel=1e-4)
 
 
-def test_posegraph_landmark_option_errors(ring_file, landmark_run, tmp_path, capsys):
+def test_posegraph_landmark_options_errors_and_robust(ring_file, landmark_run, tmp_path, capsys):
     assert main(["posegraph", str(ring_file[0]), "--out", str(tmp_path / "c"), "--init",
                  "ekfslam"]) == 2  # fmt: skip
     assert "needs landmark sightings" in capsys.readouterr().err
     run = str(landmark_run)
     assert main(["posegraph", run, "--out", str(tmp_path / "a"), "--init", "lago"]) == 2
     assert "--init lago applies to pose-only graphs" in capsys.readouterr().err
-    assert main(["posegraph", run, "--out", str(tmp_path / "b"), "--robust", "huber:1"]) == 2
-    assert "--robust applies to pose-only graphs" in capsys.readouterr().err
+    # --robust on a landmark file: the kernel on every edge and sighting (solve_landmarks's
+    # robust=, checked against gtsam in test_graph_landmarks), reported as for pose graphs
+    rc = main(["posegraph", run, "--out", str(tmp_path / "b"), "--json", "--robust", "huber:1"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    res = _last_json(cap.out)
+    assert res["robust"] == "huber:1" and res["converged"]
+    assert res["final_robust_cost"] < res["init_robust_cost"]
+    assert res["final_robust_cost"] < res["final_error"]  # Huber: ρ(e) ≤ e²/2
+    assert "robust kernel huber:1 on every edge and sighting" in cap.err

@@ -97,15 +97,23 @@ def _small_graph(seed=0, n=6, nl=3):
     )
 
 
-def _gtsam_graph(g: io.PoseGraph2D):
-    """The same factors built directly in gtsam (BetweenFactorPose2, BearingRangeFactor2D)."""
+def _gtsam_graph(g: io.PoseGraph2D, robust=None):
+    """The same factors built directly in gtsam (BetweenFactorPose2, BearingRangeFactor2D);
+    with ``robust`` (a ``graph.Robust``) every noise model is ``noiseModel.Robust``."""
+    from test_graph_robust import GTSAM
+
+    def noise(info):
+        model = gtsam.noiseModel.Gaussian.Information(info)
+        if robust is None:
+            return model
+        return gtsam.noiseModel.Robust.Create(GTSAM[robust.kind].Create(robust.threshold), model)
+
     fg = gtsam.NonlinearFactorGraph()
     for a, b, z, info in zip(g.i, g.j, g.z, g.info):
-        model = gtsam.noiseModel.Gaussian.Information(info)
-        fg.add(gtsam.BetweenFactorPose2(int(a), int(b), gtsam.Pose2(*z), model))
+        fg.add(gtsam.BetweenFactorPose2(int(a), int(b), gtsam.Pose2(*z), noise(info)))
     perm = np.array([[0, 1], [1, 0]])  # ours [range, bearing] -> gtsam's [bearing, range]
     for p, m, z, info in zip(g.obs_pose, g.obs_landmark, g.obs_z, g.obs_info):
-        model = gtsam.noiseModel.Gaussian.Information(perm @ info @ perm)
+        model = noise(perm @ info @ perm)
         fg.add(gtsam.BearingRangeFactor2D(int(p), L("l", int(m)), gtsam.Rot2(z[1]), z[0], model))
     return fg
 
@@ -464,3 +472,44 @@ def test_gn_pcg_padded_small_matches_gtsam(small):
     assert float(sol.final_error) <= F_gt * (1 + 1e-6)
     np.testing.assert_array_equal(np.asarray(sol.poses[-1]), [7.0, -2.0, 0.5])
     np.testing.assert_array_equal(np.asarray(sol.landmarks[-1]), [3.0, 4.0])
+
+
+@pytest.mark.parametrize("kind", ["huber", "cauchy"])
+def test_robust_lm_matches_gtsam_with_outliers(kind):
+    """A robust kernel on every between-edge and sighting, against gtsam's LM with
+    ``noiseModel.Robust`` on the same factors, with a corrupted sighting and loop closure: Σρ at
+    the start (exact) and at the tight optimum, and the estimate; the outliers weigh less than
+    without the kernel."""
+    import dataclasses
+
+    from jaxslam.graph import Robust, landmark_robust_cost
+
+    g = _small_graph(seed=1)
+    z, zo = g.z.copy(), g.obs_z.copy()
+    z[-1, :2] += [1.0, -0.5]  # the loop closure (0, 3)
+    zo[2, 0] += 2.0  # a range 2 m off
+    g = dataclasses.replace(g, z=z, obs_z=zo)
+    G, p0, l0 = landmark_graph_from_io(g)
+    pat = landmark_pattern(G)
+    rb = Robust(kind, 1.0)
+    fg = _gtsam_graph(g, robust=rb)
+    v = _gtsam_values(g.poses, g.landmarks)
+    sol = solve_landmarks(G, p0, l0, pattern=pat, robust=rb, rtol=1e-12, atol=1e-12)
+    assert float(sol.initial_robust_cost) == pytest.approx(fg.error(v), rel=1e-9)
+    assert float(landmark_robust_cost(G, p0, l0)) == pytest.approx(float(error(G, p0, l0)))
+    rho_gt, _, res = _gtsam_lm(fg, v, tight=True)
+    assert bool(sol.converged)
+    assert float(sol.final_robust_cost) == pytest.approx(rho_gt, rel=1e-6)
+    poses_gt = np.array([[res.atPose2(k).x(), res.atPose2(k).y(), res.atPose2(k).theta()]
+                         for k in range(g.num_poses)])  # fmt: skip
+    lms_gt = np.array([np.asarray(res.atPoint2(L("l", k))) for k in range(g.num_landmarks)])
+    np.testing.assert_allclose(np.asarray(sol.poses), poses_gt, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(sol.landmarks), lms_gt, atol=1e-5)
+    # without the kernel the outlying range pulls harder: a larger whitened residual is left on
+    # the good sightings of that landmark's other poses
+    plain = solve_landmarks(G, p0, l0, pattern=pat, rtol=1e-12, atol=1e-12)
+    r_rob = np.asarray(residuals(G, sol.poses, sol.landmarks))
+    r_plain = np.asarray(residuals(G, plain.poses, plain.landmarks))
+    others = np.flatnonzero(np.asarray(g.obs_landmark) == g.obs_landmark[2])
+    others = others[others != 2]
+    assert np.sum(r_rob[others] ** 2) < np.sum(r_plain[others] ** 2)

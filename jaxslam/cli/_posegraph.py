@@ -7,15 +7,15 @@ edges, gtsam's convention, no prior); the gauge is fixed during the solve by gts
 first pose. ``--robust KIND:THRESHOLD`` (huber|cauchy|gemanmcclure|dcs) puts gtsam's
 ``noiseModel.Robust`` kernel on every edge (:class:`jaxslam.graph.Robust`); ``--json`` then adds
 ``final_robust_cost`` (Σ ρ over the edges at the optimum) and ``init_robust_cost``. Every solver
-step of a pose-only graph is logged on stderr (step, iteration, cost, λ, accepted; ``--quiet``
-silences it); the landmark solver logs its summary only.
+step is logged on stderr (step, iteration, cost, λ, accepted; ``--quiet`` silences it).
 
 Files with range-bearing landmark sightings (gtsam load2D ``BR`` lines, e.g. Victoria Park) are
 solved jointly over poses and landmarks (:func:`jaxslam.graph.solve_landmarks`, gtsam's
 ``BearingRangeFactor2D`` convention, F over both factor kinds). ``--init ekfslam`` starts from
 the EKF-SLAM estimate of the same file (``jaxslam ekfslam`` run in-process, known
 association) — the way to Victoria Park's best known optimum (batch LM from odometry stalls in a
-poor local minimum); ``--init lago`` and ``--robust`` apply to pose-only graphs. g2o 2D has no
+poor local minimum); ``--robust`` puts the kernel on every between-edge and sighting, and
+``--init lago`` applies to pose-only graphs. g2o 2D has no
 bearing-range edge, so for such files ``optimized.g2o`` holds the estimated ``VERTEX_SE2`` and
 ``VERTEX_XY`` vertices (landmark ids offset by ``max pose id + 1``: g2o ids share one namespace)
 and the pose-pose edges; the sightings stay in the input file. 3D files are read by the library
@@ -227,8 +227,6 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
 
     from .. import graph, io
 
-    if args.robust is not None:
-        raise UsageError("--robust applies to pose-only graphs (landmark factors are not robust)")
     if args.init == "lago":
         raise UsageError("--init lago applies to pose-only graphs; use odometry or ekfslam")
     G, poses_file, lms_file = graph.landmark_graph_from_io(g)
@@ -244,10 +242,13 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
             f"{g.num_obs} sightings; F at the file's values {initial_error:.10g}, after --init "
             f"{args.init} {init_error:.10g}")  # fmt: skip
     pattern = graph.landmark_pattern(G)
+    robust = args.robust
+    if robust is not None:
+        ctx.log(f"posegraph: robust kernel {robust} on every edge and sighting")
 
     def solve():
         return graph.solve_landmarks(G, poses0, lms0, solver=args.solver, linear=args.linear,
-                                     max_steps=args.max_steps, pattern=pattern,
+                                     max_steps=args.max_steps, pattern=pattern, robust=robust,
                                      progress=_STEP_LOG)  # fmt: skip
 
     # the first run (compile + solve) logs every step; the timed rerun is silent
@@ -264,6 +265,9 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
     compile_s = max(first - solve_s, 0.0)
     poses = np.asarray(sol.poses, dtype=np.float64)
     lms = np.asarray(sol.landmarks, dtype=np.float64)
+    if robust is not None:
+        ctx.log(f"posegraph: robust cost {float(sol.initial_robust_cost):.10g} -> "
+                f"{float(sol.final_robust_cost):.10g} ({robust})")  # fmt: skip
     offset = int(g.pose_ids.max()) + 1 if g.num_poses else 0
     empty = dict(
         obs_pose=np.zeros((0,), np.int64), obs_landmark=np.zeros((0,), np.int64),
@@ -308,7 +312,15 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
         "status": int(sol.status),
         "compile_seconds": compile_s,
         "solve_seconds": solve_s,
-        "robust": None,
+        "robust": None if robust is None else str(robust),
+        **(
+            {}
+            if robust is None
+            else {
+                "init_robust_cost": float(sol.initial_robust_cost),
+                "final_robust_cost": float(sol.final_robust_cost),
+            }
+        ),
     }
 
 

@@ -27,6 +27,7 @@ from ._landmarks_solve import (
     LandmarkSolution as LandmarkSolution,
     landmark_normal_equations as landmark_normal_equations,
     landmark_pattern as landmark_pattern,
+    landmark_robust_cost as landmark_robust_cost,
     solve_landmarks as solve_landmarks,
 )
 from ._marginals import marginals as marginals
@@ -65,6 +66,7 @@ __all__ = [
     "landmark_graph_from_io",
     "landmark_normal_equations",
     "landmark_pattern",
+    "landmark_robust_cost",
     "marginals",
     "objective",
     "parse_robust",

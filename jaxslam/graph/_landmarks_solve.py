@@ -32,10 +32,12 @@ from ._landmarks import (
     LandmarkGraph,
     _check_landmarks,
     _sighting_residual,
+    bearing_range_residuals,
     landmark_error,
 )
 from ._lm import _LAMBDA_UPPER, _SUCCESS, SolveProgress, _progress_fn, gauss_newton_loop
-from ._residuals import _check_poses
+from ._residuals import _check_poses, edge_residuals
+from ._robust import Robust
 from ._solve import PRIOR_SIGMAS
 from ._sparse import (
     BlockPattern,
@@ -57,6 +59,9 @@ class LandmarkSolution(eqx.Module):
         num_accepted_steps: accepted steps (gtsam's iterations).
         status: an ``optimistix.RESULTS`` code (0 = converged).
         converged: ``status == 0`` and a finite final error.
+        initial_robust_cost, final_robust_cost: with ``robust``, ``Σ ρ(‖r‖)`` over every real
+            between-edge and sighting at the initial values and at the solution (no prior);
+            ``None`` without.
     """
 
     poses: Float[Array, "num_poses 3"]
@@ -67,6 +72,8 @@ class LandmarkSolution(eqx.Module):
     num_accepted_steps: Int[Array, ""]
     status: Int[Array, ""]
     converged: Bool[Array, ""]
+    initial_robust_cost: Scalar | None = None
+    final_robust_cost: Scalar | None = None
 
 
 def landmark_pattern(graph: LandmarkGraph) -> BlockPattern:
@@ -139,8 +146,9 @@ def _held_fixed(graph: LandmarkGraph) -> Array:
     return jnp.concatenate([~graph.between.pose_mask, ~free_lm])
 
 
-def _linearise(pattern: BlockPattern, graph: LandmarkGraph, X: Array):
-    """``H = JᵀJ``, ``g = Jᵀr`` of all factors at the nodes ``X`` (no prior, no fixing)."""
+def _linearise(pattern: BlockPattern, graph: LandmarkGraph, X: Array, robust: Robust | None = None):
+    """``H = JᵀJ``, ``g = Jᵀr`` of all factors at the nodes ``X`` (no prior, no fixing); with
+    ``robust``, each factor's whitened residual and Jacobian scaled by ``√w(‖r‖)`` first."""
     P = graph.num_poses
     b = graph.between
     xi, xj = X[b.i], X[b.j]
@@ -151,8 +159,37 @@ def _linearise(pattern: BlockPattern, graph: LandmarkGraph, X: Array):
     rb, (Ai, Aj) = _between_rJ(xi, xj, zb, Lb)
     ro, (Bi, Bj) = _sighting_rJ(xp, xl, zo, Lo)
     r = jnp.concatenate([rb, ro])
+    J_i, J_j = jnp.concatenate([Ai, Bi]), jnp.concatenate([Aj, Bj])
+    if robust is not None:
+        # gtsam's Robust::WhitenSystem, as solve_sparse (masked factors are dropped anyway)
+        sw = jnp.sqrt(robust.weight_sq(jnp.sum(r * r, axis=-1)))
+        r, J_i, J_j = r * sw[:, None], J_i * sw[:, None, None], J_j * sw[:, None, None]
     mask = jnp.concatenate([b.mask, graph.obs_mask])
-    return normal_equations(pattern, r, jnp.concatenate([Ai, Bi]), jnp.concatenate([Aj, Bj]), mask)
+    return normal_equations(pattern, r, J_i, J_j, mask)
+
+
+def landmark_robust_cost(
+    graph: LandmarkGraph,
+    poses: Float[Array, "num_poses 3"],
+    landmarks: Float[Array, "num_landmarks 2"],
+    robust: Robust | None = None,
+) -> Scalar:
+    """``Σ ρ(‖r‖)`` over the real between-edges and sightings (gtsam's
+    ``NonlinearFactorGraph.error`` when every factor's noise model is
+    ``noiseModel.Robust(kernel, Gaussian(L))``); ``robust=None`` gives :func:`landmark_error`.
+    No prior term. Static: ``robust`` and the shapes."""
+    if robust is None:
+        return landmark_error(graph, poses, landmarks)
+    if not isinstance(robust, Robust):
+        raise TypeError(f"robust: expected a graph.Robust or None, got {type(robust).__name__}")
+    re = edge_residuals(graph.between, poses)
+    rk = bearing_range_residuals(graph, poses, landmarks)
+    rho_e = robust.loss_sq(jnp.sum(re * re, axis=-1))
+    rho_k = robust.loss_sq(jnp.sum(rk * rk, axis=-1))
+    zero = jnp.zeros((), rho_e.dtype)
+    return jnp.sum(jnp.where(graph.between.mask, rho_e, zero)) + jnp.sum(
+        jnp.where(graph.obs_mask, rho_k, zero)
+    )
 
 
 def landmark_normal_equations(
@@ -194,7 +231,7 @@ def _cast(graph: LandmarkGraph, dt) -> LandmarkGraph:
 
 def _solve_impl(
     pattern, graph, poses0, landmarks0, max_steps, rtol, atol, prior_sigmas, lambda_initial,
-    *, solver, linear, pcg_rtol, pcg_max_steps, progress=None,
+    *, solver, linear, pcg_rtol, pcg_max_steps, robust=None, progress=None,
 ):  # fmt: skip
     dt = poses0.dtype
     c = lambda v: jnp.asarray(v, dt)
@@ -219,10 +256,10 @@ def _solve_impl(
 
     def cost(X):
         rp = prior_residual(X[0])
-        return landmark_error(graph, *split(X)) + 0.5 * jnp.sum(rp * rp)
+        return landmark_robust_cost(graph, *split(X), robust) + 0.5 * jnp.sum(rp * rp)
 
     def linearise(X):
-        H, g = _linearise(pattern, graph, X)
+        H, g = _linearise(pattern, graph, X, robust)
         Jp = jax.jacfwd(prior_residual)(X[0]) @ _local_frame(X[0])
         H, g = add_prior(H, g, 0, prior_residual(X[0]), Jp)
         H = eqx.tree_at(lambda m: m.diag, H, H.diag + extra)
@@ -251,13 +288,21 @@ def _solve_impl(
         num_accepted_steps=out.num_accepted,
         status=status,
         converged=(status == _SUCCESS) & jnp.isfinite(final),
+        initial_robust_cost=None
+        if robust is None
+        else landmark_robust_cost(graph, poses0, landmarks0, robust),
+        final_robust_cost=None
+        if robust is None
+        else landmark_robust_cost(graph, poses, landmarks, robust),
     )
 
 
 _solve_jit = jax.jit(
     _solve_impl,
-    static_argnames=("pattern", "solver", "linear", "pcg_rtol", "pcg_max_steps", "progress"),
-)
+    static_argnames=(
+        "pattern", "solver", "linear", "pcg_rtol", "pcg_max_steps", "robust", "progress",
+    ),
+)  # fmt: skip
 
 
 def _is_traced(x) -> bool:
@@ -279,6 +324,7 @@ def solve_landmarks(
     pcg_rtol: float | None = None,
     pcg_max_steps: int = 5000,
     pattern: BlockPattern | None = None,
+    robust: Robust | None = None,
     progress: bool | Callable[[SolveProgress], None] = False,
 ) -> LandmarkSolution:
     """Minimise F over poses and landmarks by sparse Levenberg-Marquardt or Gauss-Newton.
@@ -307,7 +353,7 @@ def solve_landmarks(
     ``singular``, ``nonfinite``). Not differentiable (a while loop with host solves).
 
     Static (recompile on change): ``solver``, ``linear``, ``pcg_rtol``, ``pcg_max_steps``,
-    ``pattern``, ``progress`` and the shapes; ``max_steps``, ``rtol``, ``atol``,
+    ``pattern``, ``robust``, ``progress`` and the shapes; ``max_steps``, ``rtol``, ``atol``,
     ``prior_sigmas`` and ``lambda_initial`` are traced. Batch graphs sharing one topology with
     ``jax.vmap(lambda g, p, l: solve_landmarks(g, p, l, pattern=pat))(graphs, poses0, lms0)``.
 
@@ -324,6 +370,10 @@ def solve_landmarks(
         pcg_rtol, pcg_max_steps: CG tolerance and cap for ``linear="pcg"``.
         pattern: :func:`landmark_pattern` of ``graph``; ``None`` builds it (needs concrete
             indices).
+        robust: a :class:`jaxslam.graph.Robust` kernel on every between-edge and sighting
+            (gtsam's ``noiseModel.Robust``, as in :func:`solve_sparse`: IRLS weights at each
+            linearisation, the robust cost for acceptance and convergence; the gauge prior is
+            never robust); ``None`` (default) is the Gaussian solve. Static.
         progress: ``True`` prints one line per step on stderr
             (:func:`jaxslam.graph.print_progress`); a callable receives a
             :class:`jaxslam.graph.SolveProgress` per step (through ``jax.debug.callback``, in
@@ -360,6 +410,8 @@ def solve_landmarks(
         raise ValueError(f"pcg_max_steps: expected a positive int, got {pcg_max_steps!r}")
     if len(prior_sigmas) != 3 or not all(float(s) > 0 for s in prior_sigmas):
         raise ValueError(f"prior_sigmas: expected three positive values, got {prior_sigmas}")
+    if robust is not None and not isinstance(robust, Robust):
+        raise TypeError(f"robust: expected a graph.Robust or None, got {type(robust).__name__}")
     n_nodes = graph.num_poses + graph.num_landmarks
     n_fac = graph.num_edges + graph.num_obs
     if pattern is None:
@@ -402,5 +454,6 @@ def solve_landmarks(
         linear=linear,
         pcg_rtol=None if pcg_rtol is None else float(pcg_rtol),
         pcg_max_steps=int(pcg_max_steps),
+        robust=robust,
         progress=_progress_fn(progress),
     )
