@@ -16,15 +16,19 @@ Accuracy: each copy's final F vs gtsam's on the same copy.
 Run: ``python -m bench.posegraph_batch [--graphs FR079_P_toro.g2o,CSAIL_P_toro.g2o] [--batch 64]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph_batch.json``.
 
-Latest (2026-12-18, 2-core CPU, no other jobs; the ratio is measured side by side in one
-process), 64 copies, float64: FR079 gtsam 6.61 s sequential vs jaxslam vmap 2.39 s (2.8x;
-compile 6.2 s), CSAIL 6.29 s vs 2.70 s (2.3x; compile 4.6 s); 64/64 converged, per-copy F equal
+Latest (2026-12-20, 2-core CPU, no other jobs; the ratio is measured side by side in one
+process), 64 copies, float64: FR079 gtsam 2.32 s sequential vs jaxslam vmap 0.87 s (2.7x;
+compile 3.0 s), CSAIL 2.82 s vs 1.07 s (2.6x; compile 2.2 s); 64/64 converged, per-copy F equal
 to gtsam's to 2.5e-8 (FR079) and 2.7e-7 (CSAIL) relative (both stop at their own 1e-5 decrease
-tests). Goal >= 10x: not reached. (An earlier run under a load average of ~20 gave 1.1x / 2.8x.)
-The host's batched block Cholesky of the 64 FR079 systems takes ~0.3 s per solve (of which the
-factorisation ~40 %, the triangular solves ~20 %, the backward-error check ~20 %); NumPy's
-einsum on the (blocks, 3, 3, 64) arrays is not the bottleneck (explicit broadcast products
-timed the same).
+tests). Goal >= 10x: not reached. The ratio moves with the machine's state: 2.8x / 2.3x on
+2026-12-18, and an FR079-only run an hour earlier on 2026-12-20 gave 4.0x (gtsam 3.64 s).
+Where the time goes (2026-12-20, FR079, 4 LM steps): the host's batched block Cholesky is 0.71
+s of the 0.91 s solve, 0.18 s per step for the 64 systems: factorisation 70 ms, triangular
+solves 31 ms, the backward-error check (block matvec and column sums) 66 ms. The arithmetic is
+~10 MFlop (74 levels, 2,433 off-diagonal blocks of L); the rest is per-level NumPy call
+overhead. The same level schedule written in JAX (gathers and scatter-adds unrolled per level)
+computed the same solution (3e-16) but took 0.31 s to factorise and 0.37 s to factorise and
+solve, after 15-35 s of compilation: XLA:CPU's scatters are slower still.
 """
 
 from __future__ import annotations
