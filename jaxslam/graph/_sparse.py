@@ -677,6 +677,12 @@ def solve_direct(
 
     Failure (singular or indefinite ``H``, non-finite values) gives ``converged = False`` and
     ``x = 0``; with ``throw=True`` it raises instead (``eqx.error_if``; not under ``vmap``).
+
+    Known limit: inside ``jax.shard_map`` over several *CPU* devices (``XLA_FLAGS=
+    --xla_force_host_platform_device_count``), JAX's host callbacks hung on a 2-core machine
+    once their inputs were large: a batch of FR079-size systems, or a plain ``pure_callback`` /
+    ``io_callback`` of an 800 KB array (8 KB was fine); no jaxslam code is involved. There, use
+    :func:`solve_pcg` (``linear="pcg"`` in the solvers), which has no callback.
     Needs SciPy (imported on first use). Static arguments: ``throw`` and ``H.pattern``.
 
     Example: ``jax.vmap(solve_direct)(H_batch, b_batch)``.
