@@ -98,7 +98,7 @@ def main(argv=None):
                 pattern.host_direct()._last = None  # no factor reused across calls or backends
                 return jax.block_until_ready(fn(G, poses0))
 
-            # first calls (jaxslam's compiles; the first per backend is timed), then interleaved
+            # one first call (the compile, timed), a gtsam warm-up, then interleaved
             # rounds: gtsam, then each backend, so that all are exposed to the same drift
             t0 = time.perf_counter()
             run_jax(backends[0])

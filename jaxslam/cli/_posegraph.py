@@ -59,6 +59,36 @@ class _StepLog:
 _STEP_LOG = _StepLog()
 
 
+def _timed_solve(ctx: Context, solve):
+    """``(solution, compile_s, solve_s)``: the first call (compile + solve) logs every solver
+    step on stderr; the timed second call is silent."""
+    import jax
+
+    t0 = time.perf_counter()
+    _STEP_LOG.ctx = ctx
+    try:
+        jax.block_until_ready(solve())
+    finally:
+        _STEP_LOG.ctx = None
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(solve())
+    solve_s = time.perf_counter() - t0
+    return sol, max(first - solve_s, 0.0), solve_s
+
+
+def _robust_keys(ctx: Context, sol, robust) -> dict:
+    """The ``--json`` robust keys of a solution (logging the robust costs), ``{}`` without."""
+    if robust is None:
+        return {}
+    ctx.log(f"posegraph: robust cost {float(sol.initial_robust_cost):.10g} -> "
+            f"{float(sol.final_robust_cost):.10g} ({robust})")  # fmt: skip
+    return {
+        "init_robust_cost": float(sol.initial_robust_cost),
+        "final_robust_cost": float(sol.final_robust_cost),
+    }
+
+
 def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", choices=("lm", "gn"), default="lm", help="default lm")
     p.add_argument("--init", choices=("odometry", "lago", "ekfslam"), default="odometry",
@@ -86,7 +116,6 @@ def _read(path: pathlib.Path):
 
 
 def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -122,28 +151,15 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     if robust is not None:
         ctx.log(f"posegraph: robust kernel {robust} on every edge")
 
-    def solve(p0):
-        return graph.solve_sparse(G, p0, solver=args.solver, linear=args.linear,
+    def solve():
+        return graph.solve_sparse(G, poses0, solver=args.solver, linear=args.linear,
                                   max_steps=args.max_steps, pattern=pattern, robust=robust,
                                   progress=_STEP_LOG)  # fmt: skip
 
-    # the first run (compile + solve) logs every step; the timed rerun is silent
-    t0 = time.perf_counter()
-    _STEP_LOG.ctx = ctx
-    try:
-        jax.block_until_ready(solve(poses0))
-    finally:
-        _STEP_LOG.ctx = None
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sol = jax.block_until_ready(solve(poses0))
-    solve_s = time.perf_counter() - t0
-    compile_s = max(first - solve_s, 0.0)
+    sol, compile_s, solve_s = _timed_solve(ctx, solve)
     poses = np.asarray(sol.poses, dtype=np.float64)
     io.write_g2o(ctx.path("optimized.g2o"), g, poses=poses)
-    if robust is not None:
-        ctx.log(f"posegraph: robust cost {float(sol.initial_robust_cost):.10g} -> "
-                f"{float(sol.final_robust_cost):.10g} ({robust})")  # fmt: skip
+    robust_keys = _robust_keys(ctx, sol, robust)
     ctx.log(f"posegraph: {args.solver} F {float(sol.final_error):.10g} after "
             f"{int(sol.num_accepted_steps)} iterations ({int(sol.num_steps)} steps), "
             f"converged={bool(sol.converged)}; wrote {ctx.path('optimized.g2o')}")  # fmt: skip
@@ -177,10 +193,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "compile_seconds": compile_s,
         "solve_seconds": solve_s,
         "robust": None if robust is None else str(robust),
+        **robust_keys,
     }
-    if robust is not None:
-        result["init_robust_cost"] = float(sol.initial_robust_cost)
-        result["final_robust_cost"] = float(sol.final_robust_cost)
     return result
 
 
@@ -221,7 +235,6 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
     """The posegraph command for a graph with range-bearing landmark sightings."""
     import dataclasses
 
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -251,23 +264,10 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
                                      max_steps=args.max_steps, pattern=pattern, robust=robust,
                                      progress=_STEP_LOG)  # fmt: skip
 
-    # the first run (compile + solve) logs every step; the timed rerun is silent
-    t0 = time.perf_counter()
-    _STEP_LOG.ctx = ctx
-    try:
-        jax.block_until_ready(solve())
-    finally:
-        _STEP_LOG.ctx = None
-    first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    sol = jax.block_until_ready(solve())
-    solve_s = time.perf_counter() - t0
-    compile_s = max(first - solve_s, 0.0)
+    sol, compile_s, solve_s = _timed_solve(ctx, solve)
     poses = np.asarray(sol.poses, dtype=np.float64)
     lms = np.asarray(sol.landmarks, dtype=np.float64)
-    if robust is not None:
-        ctx.log(f"posegraph: robust cost {float(sol.initial_robust_cost):.10g} -> "
-                f"{float(sol.final_robust_cost):.10g} ({robust})")  # fmt: skip
+    robust_keys = _robust_keys(ctx, sol, robust)
     offset = int(g.pose_ids.max()) + 1 if g.num_poses else 0
     empty = dict(
         obs_pose=np.zeros((0,), np.int64), obs_landmark=np.zeros((0,), np.int64),
@@ -313,14 +313,7 @@ def _run_landmarks(args: argparse.Namespace, ctx: Context, path: pathlib.Path, g
         "compile_seconds": compile_s,
         "solve_seconds": solve_s,
         "robust": None if robust is None else str(robust),
-        **(
-            {}
-            if robust is None
-            else {
-                "init_robust_cost": float(sol.initial_robust_cost),
-                "final_robust_cost": float(sol.final_robust_cost),
-            }
-        ),
+        **robust_keys,
     }
 
 

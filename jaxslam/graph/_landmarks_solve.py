@@ -36,7 +36,7 @@ from ._landmarks import (
     landmark_error,
 )
 from ._lm import _LAMBDA_UPPER, _SUCCESS, SolveProgress, _progress_fn, gauss_newton_loop
-from ._residuals import _check_poses, edge_residuals
+from ._residuals import _check_poses, robust_cost
 from ._robust import Robust
 from ._solve import PRIOR_SIGMAS
 from ._sparse import (
@@ -160,10 +160,8 @@ def _linearise(pattern: BlockPattern, graph: LandmarkGraph, X: Array, robust: Ro
     ro, (Bi, Bj) = _sighting_rJ(xp, xl, zo, Lo)
     r = jnp.concatenate([rb, ro])
     J_i, J_j = jnp.concatenate([Ai, Bi]), jnp.concatenate([Aj, Bj])
-    if robust is not None:
-        # gtsam's Robust::WhitenSystem, as solve_sparse (masked factors are dropped anyway)
-        sw = jnp.sqrt(robust.weight_sq(jnp.sum(r * r, axis=-1)))
-        r, J_i, J_j = r * sw[:, None], J_i * sw[:, None, None], J_j * sw[:, None, None]
+    if robust is not None:  # masked factors are dropped by normal_equations anyway
+        r, J_i, J_j = robust.whiten(r, J_i, J_j)
     mask = jnp.concatenate([b.mask, graph.obs_mask])
     return normal_equations(pattern, r, J_i, J_j, mask)
 
@@ -182,14 +180,10 @@ def landmark_robust_cost(
         return landmark_error(graph, poses, landmarks)
     if not isinstance(robust, Robust):
         raise TypeError(f"robust: expected a graph.Robust or None, got {type(robust).__name__}")
-    re = edge_residuals(graph.between, poses)
     rk = bearing_range_residuals(graph, poses, landmarks)
-    rho_e = robust.loss_sq(jnp.sum(re * re, axis=-1))
     rho_k = robust.loss_sq(jnp.sum(rk * rk, axis=-1))
-    zero = jnp.zeros((), rho_e.dtype)
-    return jnp.sum(jnp.where(graph.between.mask, rho_e, zero)) + jnp.sum(
-        jnp.where(graph.obs_mask, rho_k, zero)
-    )
+    rho_k = jnp.where(graph.obs_mask, rho_k, jnp.zeros_like(rho_k))
+    return robust_cost(graph.between, poses, robust) + jnp.sum(rho_k)
 
 
 def landmark_normal_equations(

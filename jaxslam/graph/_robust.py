@@ -139,6 +139,17 @@ class Robust(eqx.Module):
         e = _as_float(e)
         return self.weight_sq(e * e)
 
+    def whiten(
+        self,
+        r: Float[Array, "m d"],
+        J_i: Float[Array, "m d 3"],
+        J_j: Float[Array, "m d 3"],
+    ) -> tuple[Float[Array, "m d"], Float[Array, "m d 3"], Float[Array, "m d 3"]]:
+        """gtsam's ``Robust::WhitenSystem`` for ``m`` factors: each whitened residual and its
+        two Jacobian blocks scaled by ``√w(‖r‖)`` (IRLS weights at the linearisation point)."""
+        sw = jnp.sqrt(self.weight_sq(jnp.sum(r * r, axis=-1)))
+        return r * sw[:, None], J_i * sw[:, None, None], J_j * sw[:, None, None]
+
     def __str__(self) -> str:
         return f"{self.kind}:{self.threshold:g}"
 

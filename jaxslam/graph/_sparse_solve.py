@@ -83,13 +83,8 @@ def _solve_impl(
         xi, xj = poses[graph.i], poses[graph.j]
         r = _edge_residuals(xi, xj, graph.z, graph.sqrt_info)
         J_i, J_j = _edge_jacobians(xi, xj, graph.z, graph.sqrt_info)
-        if robust is not None:
-            # gtsam's Robust::WhitenSystem: scale the whitened edge by √w(‖r‖) (IRLS weights at
-            # the linearisation point; masked edges are dropped by normal_equations anyway)
-            sw = jnp.sqrt(robust.weight_sq(jnp.sum(r * r, axis=-1)))
-            r = r * sw[:, None]
-            J_i = J_i * sw[:, None, None]
-            J_j = J_j * sw[:, None, None]
+        if robust is not None:  # masked edges are dropped by normal_equations anyway
+            r, J_i, J_j = robust.whiten(r, J_i, J_j)
         H, g = normal_equations(pattern, r, J_i, J_j, graph.mask)
         H, g = add_prior(H, g, 0, prior_residual(poses[0]), jax.jacfwd(prior_residual)(poses[0]))
         # pad poses: identity block, zero gradient, so their step is exactly zero
