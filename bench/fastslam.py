@@ -15,13 +15,18 @@ Parts (each writes ``bench/results/fastslam*.json``):
 - ``--speed`` (default): ``--speed-scans`` scans from scan 100 on a 40 m x 40 m grid around
   their start, for each ``--particles`` count and both proposals, then ``--size-particles``
   particles on the other ``--sizes`` (map side in metres): first call (compile + run) and the
-  steady-state seconds per scan (median of ``--repeats`` further calls, ``_common.time_jax``).
+  steady-state seconds per scan (median of ``--repeats`` further calls; each call gets a fresh
+  set, made outside the timing, and donates it, as the CLI does).
   Known-pose mapping speed vs a NumPy baseline is ``bench/grid_mapping.py``.
   Each row also records this machine's speed right before it, ``filterpy_steps_per_s``
   (``bench._common.speed_index``: filterpy's EKF-SLAM loop of ``bench/ekf_slam.py``), and
   ``ms_per_scan_reference``, the per-scan time scaled to the issue's reference machine (filterpy
   1,700 steps/s): an estimate for the absolute goal (30 ms/scan) on a machine whose speed
   drifts ~3x between days (2026-12-20: 14.3 ms/scan measured, ~31 ms scaled, 30 particles).
+- ``--memory``: copies of the maps on ``--memory-sizes`` grids (40 m, and 136 m, about the whole
+  log's 127 m x 137 m grid), ``--size-particles`` particles, ``--memory-scans`` scans: whole
+  copies (no donation, whole maps resampled), donation, donation with resampling inside the
+  written extent (:func:`memory`), interleaved, least time of ``--rounds``.
 - ``--study``: ``--seeds`` seeds x ``--study-particles`` x both proposals over the first
   ``--study-scans`` scans (default: the whole log); success = relation error (consecutive
   GMapping-matched scans, mean) <= 0.10 m and <= 2 deg.
@@ -121,9 +126,10 @@ def run_log(fr, spec, n, proposal, odom, inc, ranges, seed):
 
 
 def speed(args) -> dict:
+    import jax
     import jax.random as jr
 
-    from bench._common import REFERENCE_FILTERPY_STEPS_PER_S, speed_index, time_jax, write_result
+    from bench._common import REFERENCE_FILTERPY_STEPS_PER_S, speed_index, write_result
     from jaxslam import fastslam
 
     # Scans 100.. (the robot stands still for the first ~25); the grid is centred on scan 100.
@@ -136,13 +142,22 @@ def speed(args) -> dict:
         spec = spec_square(metres, args.resolution, centre=np.asarray(odom[0, :2]))
         for proposal in ("scanmatch", "odometry"):
             params = make_params(fr, spec, n, proposal)
-            p0 = fastslam.init_particles(n, odom[0], spec, S)
-            f = lambda: fastslam.run(
-                p0, inc, ranges, key=jr.key(0), params=params, check_extent=False
-            )
             fp = speed_index()  # the machine's speed right before the row (it drifts)
-            t = time_jax(lambda: f().trajectory, repeats=args.repeats)
-            upd = int(np.sum(np.asarray(f().updated)))
+            # as jaxslam fastslam runs: the set donated to run (a fresh one per call, made
+            # outside the timing)
+            calls, upd = [], 0
+            for _ in range(args.repeats + 1):
+                p0 = fastslam.init_particles(n, odom[0], spec, S)
+                jax.block_until_ready(p0)
+                t0 = time.perf_counter()
+                res = fastslam.run(p0, inc, ranges, key=jr.key(0), params=params,
+                                   check_extent=False, donate=True)  # fmt: skip
+                jax.block_until_ready(res)
+                calls.append(time.perf_counter() - t0)
+                upd = int(np.sum(np.asarray(res.updated)))
+                del res, p0
+            steady = float(np.median(calls[1:]))
+            t = dict(first_call_s=calls[0], steady_s=steady)
             row = dict(
                 particles=n,
                 proposal=proposal,
@@ -173,6 +188,76 @@ def speed(args) -> dict:
             )
             write_result("fastslam" + args.tag, out)  # after every row: partial runs count
     return out
+
+
+def memory(args) -> dict:
+    """The maps' memory traffic: the same run three ways, interleaved in one process (least time
+    of the rounds after the first, which compiles), on ``--memory-scans`` scans:
+
+    - ``full_copy``: ``run`` without donation (it copies the input maps when it starts) and
+      resampling that copies whole maps (the set's ``extent`` set to the whole grid), as before
+      2026-12-20;
+    - ``donated``: ``run(..., donate=True)`` (the maps are updated in the input's buffer), whole
+      maps copied on resampling;
+    - ``donated_extent``: donated, and resampling copies only the ``extent`` box of the maps
+      (the default, as ``jaxslam fastslam`` runs).
+
+    The set is made fresh before every call (not timed). The three give the same trajectory."""
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import jax.random as jr
+
+    from bench._common import speed_index, write_result
+    from jaxslam import fastslam
+
+    fr, _, S, odom, inc, ranges = load(args.memory_scans, start=100)
+    n = args.size_particles
+    rows = []
+    for metres in [float(v) for v in args.memory_sizes.split(",")]:
+        spec = spec_square(metres, args.resolution, centre=np.asarray(odom[0, :2]))
+        H, W = spec.shape
+        params = make_params(fr, spec, n, "scanmatch")
+        times: dict[str, list[float]] = {}
+        trajectories, info = {}, {}
+        fp = speed_index()
+        for r in range(args.rounds):
+            for mode in ("full_copy", "donated", "donated_extent"):
+                p0 = fastslam.init_particles(n, odom[0], spec, S)
+                if mode != "donated_extent":
+                    whole = jnp.asarray([0, H, 0, W], jnp.int32)
+                    p0 = eqx.tree_at(lambda p: p.extent, p0, whole)
+                jax.block_until_ready(p0)
+                t0 = time.perf_counter()
+                res = fastslam.run(p0, inc, ranges, key=jr.key(0), params=params,
+                                   check_extent=False, donate=mode != "full_copy")  # fmt: skip
+                jax.block_until_ready(res)
+                times.setdefault(mode, []).append(time.perf_counter() - t0)
+                trajectories[mode] = np.asarray(res.trajectory)
+                if mode == "donated_extent":
+                    r0, r1, c0, c1 = (int(v) for v in res.particles.extent)
+                    info = dict(resamples=int(np.sum(np.asarray(res.resampled))),
+                                extent=[r0, r1, c0, c1],
+                                extent_fraction=(r1 - r0) * (c1 - c0) / (H * W))  # fmt: skip
+                del res, p0
+        same = all(np.array_equal(trajectories["full_copy"], t) for t in trajectories.values())
+        row = dict(particles=n, map_metres=metres, grid_shape=[H, W], scans=S,
+                   map_megabytes=n * H * W * 4 / 1e6, same_trajectories=bool(same),
+                   rounds=args.rounds, filterpy_steps_per_s=fp, **info)  # fmt: skip
+        for mode, ts in times.items():
+            row[f"{mode}_ms_per_scan"] = 1000 * min(ts[1:]) / S
+            row[f"{mode}_all_s"] = ts
+        row["full_copy_over_donated_extent"] = (
+            row["full_copy_ms_per_scan"] / row["donated_extent_ms_per_scan"]
+        )
+        row["donated_over_donated_extent"] = (
+            row["donated_ms_per_scan"] / row["donated_extent_ms_per_scan"]
+        )
+        print({k: v for k, v in row.items() if not k.endswith("_all_s")}, flush=True)
+        rows.append(row)
+        write_result("fastslam_memory" + args.tag, dict(resolution=args.resolution,
+                     load_average=list(os.getloadavg()), rows=rows))  # fmt: skip
+    return dict(rows=rows)
 
 
 def study(args) -> dict:
@@ -223,6 +308,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--speed", action="store_true")
     ap.add_argument("--study", action="store_true")
+    ap.add_argument("--memory", action="store_true", help="map copies: donation, extent")
+    ap.add_argument("--memory-sizes", default="40,136", help="map sides (m) of --memory")
+    ap.add_argument("--memory-scans", type=int, default=400, help="scans of --memory")
+    ap.add_argument("--rounds", type=int, default=4, help="interleaved rounds of --memory")
     ap.add_argument("--resolution", type=float, default=0.05)
     ap.add_argument("--particles", default="10,30,100,300")
     ap.add_argument("--speed-scans", type=int, default=60)
@@ -236,10 +325,12 @@ def main() -> None:
     ap.add_argument("--png", default=None, help="write each study map to PREFIX_*.png")
     ap.add_argument("--tag", default="", help="suffix of the result file name")
     args = ap.parse_args()
-    if not (args.speed or args.study):
+    if not (args.speed or args.study or args.memory):
         args.speed = True
     if args.speed:
         speed(args)
+    if args.memory:
+        memory(args)
     if args.study:
         study(args)
 

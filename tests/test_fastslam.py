@@ -194,6 +194,7 @@ def _labelled_set(log_weights):
         step_index=jnp.asarray(2, jnp.int32),
         num_resamples=jnp.asarray(0, jnp.int32),
         motion_since_update=jnp.zeros(2),
+        extent=jnp.asarray([0, 3, 0, 4], jnp.int32),
     )
 
 
@@ -228,6 +229,75 @@ def test_in_place_permutation_equals_gather(getkey):
         a, b = f((rows, traj), idx)
         np.testing.assert_array_equal(np.asarray(a), np.asarray(rows[idx]))
         np.testing.assert_array_equal(np.asarray(b), np.asarray(traj[idx]))
+
+
+def test_in_place_map_permutation_copies_the_extent(getkey):
+    """The maps' permutation copies tiles of the extent only; with every map 0 outside the
+    extent it equals a gather: grids smaller than a tile, extents on the border, not a multiple
+    of the tile, empty."""
+    from jaxslam.fastslam._resample import _permute_maps
+
+    n = 7
+    f = jax.jit(_permute_maps)
+    for (h, w), ext in [
+        ((3, 4), (0, 3, 0, 4)),
+        ((3, 4), (1, 2, 2, 4)),
+        ((150, 600), (10, 140, 5, 590)),
+        ((150, 600), (0, 150, 0, 600)),
+        ((150, 600), (149, 150, 0, 1)),
+        ((150, 600), (150, 0, 600, 0)),  # empty: nothing is copied
+    ]:
+        r0, r1, c0, c1 = ext
+        g = jr.normal(getkey(), (n, h, w))
+        mask = np.zeros((h, w), bool)
+        mask[r0:r1, c0:c1] = True
+        g = jnp.where(jnp.asarray(mask)[None], g, 0.0)
+        for idx in [np.arange(n), np.zeros(n, int), np.repeat([1, 3, 6], [3, 3, 1])] + [
+            np.sort(np.asarray(jr.randint(getkey(), (n,), 0, n))) for _ in range(5)
+        ]:
+            idx = jnp.asarray(idx, jnp.int32)
+            got = f(g, idx, jnp.asarray(ext, jnp.int32))
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(g[idx]))
+
+
+def test_extent_bounds_the_maps_and_resampling_equals_full_copies(laser_run):
+    """``ParticleSet.extent`` after a run bounds every nonzero cell of every map (and is not the
+    whole grid), and a run that resamples gives exactly the same set as one whose extent is the
+    whole grid from the start (full copies of the maps)."""
+    run = laser_run
+    params = _params(run, num_iterations=2, resample_threshold=1.0)
+    p0 = fastslam.init_particles(4, run.poses[0], SPEC, 8)
+    full = eqx.tree_at(lambda p: p.extent, p0, jnp.asarray([0, 90, 0, 110], jnp.int32))
+    key = jr.key(5)
+    a = fastslam.run(p0, run.odometry[:8], run.scans[:8], key=key, params=params).particles
+    b = fastslam.run(full, run.odometry[:8], run.scans[:8], key=key, params=params).particles
+    assert int(a.num_resamples) >= 3
+    r0, r1, c0, c1 = (int(v) for v in a.extent)
+    assert 0 <= r0 < r1 <= 90 and 0 <= c0 < c1 <= 110 and (r1 - r0) * (c1 - c0) < 90 * 110
+    outside = np.ones((90, 110), bool)
+    outside[r0:r1, c0:c1] = False
+    g = np.asarray(a.grids)
+    assert np.all(g[:, outside] == 0.0) and np.any(g[:, ~outside] != 0.0)
+    # One scan's box against the cells integrate_scans writes: it contains them and is tight
+    # up to its margin (one cell; the free samples of a no-return beam may stop a cell short).
+    # (A run's extent is the union over all particles ever, also those resampled away.)
+    from jaxslam.fastslam._step import _mapped_extent
+
+    for t in range(3):
+        x = run.poses[t + 1 : t + 3]
+        e = np.asarray(_mapped_extent(SPEC, x, run.scans[t], run.beam_angles, params.mapping))
+        one = grid.integrate_scans(jnp.zeros((2, 90, 110)), SPEC, x, run.scans[t],
+                                   run.beam_angles, params.mapping)  # fmt: skip
+        nz = np.argwhere(np.any(np.asarray(one) != 0.0, axis=0))
+        lo, hi = nz.min(0), nz.max(0) + 1
+        assert e[0] <= lo[0] and e[1] >= hi[0] and e[2] <= lo[1] and e[3] >= hi[1]
+        assert max(lo[0] - e[0], e[1] - hi[0], lo[1] - e[2], e[3] - hi[1]) <= 2
+    for x, y in zip(jax.tree.leaves(eqx.tree_at(lambda p: p.extent, a, b.extent)),
+                    jax.tree.leaves(b), strict=True):  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    with pytest.raises(ValueError, match="extent"):
+        fastslam.ParticleSet(**{**{k: getattr(p0, k) for k in p0.__dataclass_fields__},
+                                "extent": jnp.zeros(3, jnp.int32)})  # fmt: skip
 
 
 def test_resample_is_noop_when_neff_at_least_half(getkey):
@@ -294,6 +364,32 @@ def test_float32_run(laser_run):
     assert res.map.dtype == jnp.float32 and res.trajectory.dtype == jnp.float32
     assert bool(jnp.all(jnp.isfinite(res.trajectory)))
     np.testing.assert_allclose(res.trajectory, run.poses[1:6], atol=0.1)
+
+
+def test_donated_run_updates_the_input_buffer_and_equals_plain_run(laser_run):
+    """``run(..., donate=True)`` updates the maps in the input's buffer (the same buffer comes
+    back, the input is deleted), call after call, with the same results as plain runs."""
+    run = laser_run
+    params = _params(run, num_iterations=3)
+    x0 = run.poses[0].astype(jnp.float32)
+    u, z = run.odometry[:6].astype(jnp.float32), run.scans[:6].astype(jnp.float32)
+    k1, k2 = jr.split(jr.key(3))
+    p1 = fastslam.init_particles(2, x0, SPEC, 6)
+    ptr = p1.grids.unsafe_buffer_pointer()
+    a = fastslam.run(p1, u[:3], z[:3], key=k1, params=params, donate=True)
+    assert p1.grids.is_deleted()
+    assert a.particles.grids.unsafe_buffer_pointer() == ptr
+    with pytest.raises(RuntimeError, match="deleted"):
+        np.asarray(p1.grids)
+    b = fastslam.run(a.particles, u[3:], z[3:], key=k2, params=params, donate=True)
+    assert b.particles.grids.unsafe_buffer_pointer() == ptr
+    # the same two calls without donation
+    a2 = fastslam.run(fastslam.init_particles(2, x0, SPEC, 6), u[:3], z[:3], key=k1,
+                      params=params)  # fmt: skip
+    b2 = fastslam.run(a2.particles, u[3:], z[3:], key=k2, params=params)
+    assert not a2.particles.grids.is_deleted()
+    for got, want in zip(jax.tree.leaves(b), jax.tree.leaves(b2), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 # --------------------------------------------------------------------------- bad input

@@ -149,7 +149,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
             c1 = min(c0 + CHUNK, S)
             key, sub = jr.split(key)
             res = fastslam.run(particles, inc[c0:c1], jnp.asarray(ranges[c0:c1], dtype),
-                               key=sub, params=params)  # fmt: skip
+                               key=sub, params=params, donate=True)  # fmt: skip
+            # donated: each chunk updates the maps in place (no copy of all maps per chunk)
             particles = res.particles
             resamples += int(np.sum(np.asarray(res.resampled)))
             updates += int(np.sum(np.asarray(res.updated)))

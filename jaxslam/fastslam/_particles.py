@@ -5,10 +5,13 @@ particle axis is an array axis, so matching and weighting are one ``jax.vmap``, 
 :func:`jaxslam.grid.integrate_scans` and resampling copies the replaced maps in place. The cost is
 ``N * H * W * itemsize`` bytes: 30 particles of a 40 m x 40 m map at 5 cm (800 x 800 cells) in
 float32 are ``30 * 640 000 * 4 = 76.8 MB`` (twice that in float64; one more copy when
-:func:`jaxslam.fastslam.run` starts, as its input is not donated). Tree-shared maps (DP-SLAM,
-GMapping's reference-counted nodes) save memory but need pointer chasing that XLA cannot
-vectorise; at the sizes of the Intel log (30-100 particles) the dense stack fits a laptop and a
-GPU comfortably, and beyond that one lowers the resolution or the particle count.
+:func:`jaxslam.fastslam.run` starts, unless its input is donated with ``donate=True``).
+Tree-shared maps (DP-SLAM, GMapping's reference-counted nodes) save memory but need pointer
+chasing that XLA cannot vectorise; at the sizes of the Intel log (30-100 particles) the dense
+stack fits a laptop and a GPU comfortably, and beyond that one lowers the resolution or the
+particle count. Resampling copies a replaced map only inside ``extent``, the box of cells
+that mapping has written so far (Intel's whole log: about a third of the grid its odometry
+needs).
 
 Trajectories are stored in full, ``trajectories[(N, T, 3)]`` with ``T`` the number of scans, and
 are gathered together with the grids on resampling (``T * 3 * itemsize`` bytes a particle: 65 kB
@@ -41,6 +44,10 @@ class ParticleSet(eqx.Module):
         motion_since_update: ``(2,)`` odometry travelled and turned (summed ``|(dx, dy)|`` in m
             and ``|dθ|`` in rad) since the last scan that was matched and mapped (see
             ``FastSlamParams.update_distance``); zeros at the start.
+        extent: ``(4,)`` int32 ``(r0, r1, c0, c1)``: every grid is 0 outside rows ``r0:r1`` and
+            columns ``c0:c1`` (the cells that mapping has written to, grown by every mapped
+            scan; empty, ``r0 >= r1``, for blank maps). Resampling copies only this part of a
+            map. A set built by hand with non-blank grids must say so: ``(0, H, 0, W)``.
     """
 
     poses: Float[Array, "num_particles 3"]
@@ -50,6 +57,14 @@ class ParticleSet(eqx.Module):
     step_index: Int[Array, ""]
     num_resamples: Int[Array, ""]
     motion_since_update: Float[Array, "2"]
+    extent: Int[Array, "4"]
+
+    def __check_init__(self):
+        if jnp.shape(self.extent) != (4,):
+            raise ValueError(
+                "extent must have shape (4,) as (r0, r1, c0, c1), the rows and columns outside "
+                f"which every grid is 0 ((0, H, 0, W) for any maps), got {jnp.shape(self.extent)}"
+            )
 
     @property
     def num_particles(self) -> int:
@@ -92,7 +107,14 @@ def init_particles(
         step_index=jnp.zeros((), jnp.int32),
         num_resamples=jnp.zeros((), jnp.int32),
         motion_since_update=jnp.zeros((2,), dtype),
+        extent=blank_extent(spec.shape),
     )
+
+
+def blank_extent(shape: tuple[int, int]) -> Int[Array, "4"]:
+    """The empty :attr:`ParticleSet.extent` of blank ``(H, W)`` maps: ``(H, 0, W, 0)``."""
+    h, w = shape
+    return jnp.asarray([h, 0, w, 0], jnp.int32)
 
 
 def normalize_log_weights(log_weights: Float[ArrayLike, " n"]) -> Float[Array, " n"]:

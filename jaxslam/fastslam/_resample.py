@@ -46,7 +46,42 @@ def systematic_resample(
     return jnp.minimum(idx, n - 1).astype(jnp.int32)
 
 
-def _permute_rows(arrays: tuple[Array, ...], idx: Array) -> tuple[Array, ...]:
+def _permute_maps(grids: Array, idx: Array, extent: Array) -> Array:
+    """``grids[idx]`` for a non-decreasing ``idx``, in place, copying only rows ``r0:r1`` and
+    columns ``c0:c1`` of each moved map (``extent``; every map is 0 outside it, so the rest of
+    the copy is the same zeros). See :func:`_permute_rows` for the order of the copies.
+
+    The box is copied in static ``(64, 256)`` tiles (fewer where the grid is smaller), the last
+    tile of a row or column shifted back to stay inside the grid (an overlap copies the same
+    values twice)."""
+    _, h, w = grids.shape
+    th, tw = min(64, h), min(256, w)
+    r0, r1, c0, c1 = (extent[i].astype(jnp.int32) for i in range(4))
+    nr = jnp.where(r1 > r0, (r1 - r0 + th - 1) // th, 0)
+    nc = jnp.where(c1 > c0, (c1 - c0 + tw - 1) // tw, 0)
+
+    def copy(a, src, dst):
+        src, dst = src.astype(jnp.int32), dst.astype(jnp.int32)
+
+        def tile(t, a):
+            i, j = t // nc, t % nc
+            rs = jnp.minimum(r0 + i * th, h - th).astype(jnp.int32)
+            cs = jnp.minimum(c0 + j * tw, w - tw).astype(jnp.int32)
+            block = jax.lax.dynamic_slice(a, (src, rs, cs), (1, th, tw))
+            return jax.lax.dynamic_update_slice(a, block, (dst, rs, cs))
+
+        return jax.lax.fori_loop(0, nr * nc, tile, a)
+
+    return _permute_rows((grids,), idx, copy=copy)[0]
+
+
+def _copy_row(a: Array, src: Array, dst: Array) -> Array:
+    return jax.lax.dynamic_update_index_in_dim(
+        a, jax.lax.dynamic_index_in_dim(a, src, 0, keepdims=True), dst, 0
+    )
+
+
+def _permute_rows(arrays: tuple[Array, ...], idx: Array, *, copy=_copy_row) -> tuple[Array, ...]:
     """``a[idx]`` for each array (rows = first axis), in place, for a non-decreasing ``idx``.
 
     Only the rows with ``idx[k] != k`` are copied, one ``dynamic_update_slice`` each in two
@@ -56,6 +91,7 @@ def _permute_rows(arrays: tuple[Array, ...], idx: Array) -> tuple[Array, ...]:
     has ``j > k`` for every ``k`` written so far; in the descending pass ``j < k``; and a row
     written by one pass is never read by the other). A gather ``a[idx]`` would instead copy every
     row into a new buffer (the maps of all particles: 77 MB for 30 particles of 800 x 800 cells).
+    ``copy(a, src, dst)`` copies row ``src`` of ``a`` onto row ``dst`` (default: the whole row).
     """
     n = idx.shape[0]
     k = jnp.arange(n, dtype=idx.dtype)
@@ -67,12 +103,7 @@ def _permute_rows(arrays: tuple[Array, ...], idx: Array) -> tuple[Array, ...]:
         def body(i, arrs):
             dst = order[i]
             src = idx[dst]
-            return tuple(
-                jax.lax.dynamic_update_index_in_dim(
-                    a, jax.lax.dynamic_index_in_dim(a, src, 0, keepdims=True), dst, 0
-                )
-                for a in arrs
-            )
+            return tuple(copy(a, src, dst) for a in arrs)
 
         return jax.lax.fori_loop(0, count, body, arrays)
 
@@ -89,7 +120,8 @@ def resample(
     and resets the log-weights to uniform ``-log N``; ``num_resamples`` counts it. With
     ``N_eff >= threshold * N`` the set (weights included) is returned as is. The grids and
     trajectories are permuted in place, copying only the particles that are replaced (no
-    ``lax.cond``, no full copy of the maps; see ``_permute_rows``).
+    ``lax.cond``, no full copy of the maps; see ``_permute_rows``), and of a replaced map only
+    its part inside ``particles.extent`` (the rest is 0 in every map).
 
     Args:
         particles: the set, log-weights normalised or not.
@@ -125,7 +157,8 @@ def _resample_if(
     lw = particles.log_weights
     do = allowed & (effective_sample_size(lw) < threshold * n)
     idx = jnp.where(do, systematic_resample(lw, key=key), jnp.arange(n, dtype=jnp.int32))
-    grids, trajectories = _permute_rows((particles.grids, particles.trajectories), idx)
+    grids = _permute_maps(particles.grids, idx, particles.extent)
+    (trajectories,) = _permute_rows((particles.trajectories,), idx)
     uniform = jnp.full_like(lw, -jnp.log(jnp.asarray(float(n), lw.dtype)))
     if score_correction:
         la = normalize_log_weights(lw)[idx]
@@ -140,5 +173,6 @@ def _resample_if(
         step_index=particles.step_index,
         num_resamples=particles.num_resamples + do.astype(particles.num_resamples.dtype),
         motion_since_update=particles.motion_since_update,
+        extent=particles.extent,
     )
     return out, do

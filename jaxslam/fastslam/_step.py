@@ -34,6 +34,7 @@ matching and weighting (they still map up to ``mapping.usable_range``).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import equinox as eqx
@@ -257,6 +258,44 @@ def _hits_outside(
     e = pose[None, :2] + r[:, None] * jnp.stack([jnp.cos(phi), jnp.sin(phi)], axis=-1)
     out = hit & ~grid.in_bounds(spec, grid.world_to_cell(spec, e))
     return jnp.sum(out.astype(jnp.int32))
+
+
+def _mapped_extent(
+    spec: grid.GridSpec, poses: Array, z: Array, angles: Array, mapping: grid.MappingParams
+) -> Array:
+    """``(r0, r1, c0, c1)`` bounding the cells that :func:`jaxslam.grid.integrate_scans` of the
+    scan ``z`` writes into the maps at ``poses`` (clipped to the grid; empty when it writes none).
+
+    Mapping writes only cells of points on the segments from a pose to ``pose + l_b u_b``,
+    ``l_b = min(z_b, usable_range)`` (free samples and the hit cell). The cell of a point is
+    ``floor`` of its coordinates, monotone along a segment, so the cells of both ends bound
+    them; one cell of margin on each side absorbs rounding of the endpoint's arithmetic."""
+    h, w = spec.shape
+    dtype = poses.dtype
+    valid = jnp.isfinite(z) & (z >= 0)
+    length = jnp.where(valid, jnp.minimum(z, mapping.usable_range), 0.0)
+    live = valid & (length > 0)
+    phi = poses[:, 2:3] + angles[None, :]
+    ex = poses[:, 0:1] + length[None, :] * jnp.cos(phi)
+    ey = poses[:, 1:2] + length[None, :] * jnp.sin(phi)
+    o = spec.origin.astype(dtype)
+    cols = jnp.floor((jnp.concatenate([ex, poses[:, 0:1]], axis=1) - o[0]) / spec.resolution)
+    rows = jnp.floor((jnp.concatenate([ey, poses[:, 1:2]], axis=1) - o[1]) / spec.resolution)
+    keep = jnp.concatenate([jnp.broadcast_to(live, ex.shape), jnp.ones_like(ex[:, :1], bool)], 1)
+    keep = keep & jnp.isfinite(rows) & jnp.isfinite(cols)
+    big = jnp.asarray(4.0 * (h + w) + 8.0, dtype)  # far off the grid, still an exact int32
+    lo_r = jnp.min(jnp.where(keep, jnp.clip(rows, -big, big), big)) - 1
+    hi_r = jnp.max(jnp.where(keep, jnp.clip(rows, -big, big), -big)) + 2
+    lo_c = jnp.min(jnp.where(keep, jnp.clip(cols, -big, big), big)) - 1
+    hi_c = jnp.max(jnp.where(keep, jnp.clip(cols, -big, big), -big)) + 2
+    ext = jnp.stack([jnp.clip(lo_r, 0, h), jnp.clip(hi_r, 0, h), jnp.clip(lo_c, 0, w),
+                     jnp.clip(hi_c, 0, w)]).astype(jnp.int32)  # fmt: skip
+    return jnp.where(jnp.any(live), ext, jnp.asarray([h, 0, w, 0], jnp.int32))
+
+
+def _union_extent(a: Array, b: Array) -> Array:
+    return jnp.stack([jnp.minimum(a[0], b[0]), jnp.maximum(a[1], b[1]),
+                      jnp.minimum(a[2], b[2]), jnp.maximum(a[3], b[3])])  # fmt: skip
 
 
 def match_scan(
@@ -506,6 +545,13 @@ def step(
         step_index=t + 1,
         num_resamples=particles.num_resamples,
         motion_since_update=jnp.where(do, jnp.zeros((2,), dtype), moved),
+        extent=jnp.where(
+            do,
+            _union_extent(
+                particles.extent, _mapped_extent(spec, matched, z, angles, params.mapping)
+            ),
+            particles.extent,
+        ),
     )
     n_eff = effective_sample_size(lw)
     outside = jax.vmap(lambda x: _hits_outside(spec, x, z, angles, params.mapping))(matched)
@@ -585,8 +631,7 @@ def _proposal(z_match: Array, angles: Array, params: FastSlamParams):
     return propose_all
 
 
-@eqx.filter_jit
-def _run(particles, odometry, scans, key, params):
+def _run_impl(particles, odometry, scans, key, params):
     keys = jr.split(key, scans.shape[0])
 
     def body(p, xs):
@@ -613,6 +658,14 @@ def _run(particles, odometry, scans, key, params):
     )
 
 
+_run = eqx.filter_jit(_run_impl)
+
+
+@functools.partial(jax.jit, static_argnums=5, donate_argnums=0)
+def _run_donating(particles, odometry, scans, key, dynamic, static):
+    return _run_impl(particles, odometry, scans, key, eqx.combine(dynamic, static))
+
+
 def run(
     particles: ParticleSet,
     odometry: Float[ArrayLike, "num_scans 3"],
@@ -621,6 +674,7 @@ def run(
     key: PRNGKey,
     params: FastSlamParams,
     check_extent: bool = True,
+    donate: bool = False,
 ) -> FastSlamResult:
     """Grid FastSLAM over a log: :func:`step` in a jitted ``lax.scan`` over the scans.
 
@@ -642,6 +696,12 @@ def run(
             :func:`jaxslam.grid.spec_from_poses` of the estimated trajectory) instead of
             returning a map that silently lost those obstacles. Under a transformation, read
             ``result.fits`` / ``result.hits_outside``.
+        donate: give ``particles``' buffers to the result (``jax.jit``'s ``donate_argnums``):
+            the maps are updated in the input's memory instead of a copy of the whole
+            ``(N, H, W)`` stack made when the call starts (and the pages of a fresh buffer
+            faulted in): less time and memory per call on large maps. ``particles`` must not be
+            used afterwards (JAX raises "Array has been deleted"). Ignored under an outer
+            ``jit``. Default False.
 
     Example (seeds in parallel): ``jax.vmap(lambda k: run(p0, odo, scans, key=k,
     params=params))(keys)``.
@@ -679,7 +739,11 @@ def run(
             f"scans need {start + scans.shape[0]}: make the set with init_particles(..., "
             f"num_scans={start + scans.shape[0]})"
         )
-    result = _run(particles, odometry, scans, key, params)
+    if donate:
+        dynamic, static = eqx.partition(params, eqx.is_array)
+        result = _run_donating(particles, odometry, scans, key, dynamic, static)
+    else:
+        result = _run(particles, odometry, scans, key, params)
     ok = concrete(result.fits)
     if check_extent and ok is not None and not bool(ok):
         traj = np.asarray(result.trajectory[start : start + scans.shape[0]])
