@@ -22,7 +22,8 @@ Parts (each writes ``bench/results/fastslam*.json``):
   (``bench._common.speed_index``: filterpy's EKF-SLAM loop of ``bench/ekf_slam.py``), and
   ``ms_per_scan_reference``, the per-scan time scaled to the issue's reference machine (filterpy
   1,700 steps/s): an estimate for the absolute goal (30 ms/scan) on a machine whose speed
-  drifts ~3x between days (2026-12-20: 14.3 ms/scan measured, ~31 ms scaled, 30 particles).
+  drifts ~3x between days (2026-12-20, 30 particles: 14.3 and 14.1 ms/scan measured at 13:34 and
+  18:36, 30.6 and 17.6 ms scaled: the scaling is as noisy as the machine).
 - ``--memory``: copies of the maps on ``--memory-sizes`` grids (40 m, and 136 m, about the whole
   log's 127 m x 137 m grid), ``--size-particles`` particles, ``--memory-scans`` scans: whole
   copies (no donation, whole maps resampled), donation, donation with resampling inside the
