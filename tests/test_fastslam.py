@@ -232,9 +232,9 @@ def test_in_place_permutation_equals_gather(getkey):
 
 
 def test_in_place_map_permutation_copies_the_extent(getkey):
-    """The maps' permutation copies tiles of the extent only; with every map 0 outside the
-    extent it equals a gather: grids smaller than a tile, extents on the border, not a multiple
-    of the tile, empty."""
+    """With every map 0 outside the extent's box, the maps' permutation equals a gather: grids
+    smaller than a tile, extents on the border, not a multiple of the tile; an empty extent
+    copies nothing (maps nonzero everywhere stay as they are)."""
     from jaxslam.fastslam._resample import _permute_maps
 
     n = 7
@@ -251,13 +251,29 @@ def test_in_place_map_permutation_copies_the_extent(getkey):
         g = jr.normal(getkey(), (n, h, w))
         mask = np.zeros((h, w), bool)
         mask[r0:r1, c0:c1] = True
-        g = jnp.where(jnp.asarray(mask)[None], g, 0.0)
+        empty = r0 >= r1
+        if not empty:  # (the tiles may copy cells outside the box: zeros there)
+            g = jnp.where(jnp.asarray(mask)[None], g, 0.0)
         for idx in [np.arange(n), np.zeros(n, int), np.repeat([1, 3, 6], [3, 3, 1])] + [
             np.sort(np.asarray(jr.randint(getkey(), (n,), 0, n))) for _ in range(5)
         ]:
             idx = jnp.asarray(idx, jnp.int32)
             got = f(g, idx, jnp.asarray(ext, jnp.int32))
-            np.testing.assert_array_equal(np.asarray(got), np.asarray(g[idx]))
+            want = np.asarray(g) if empty else np.asarray(g[idx])
+            np.testing.assert_array_equal(np.asarray(got), want)
+    # under vmap (its own rule: whole maps copied, the extents unused) it is a gather per member
+    g = jr.normal(getkey(), (3, n, 20, 30))
+    idx = jnp.stack(
+        [
+            jnp.arange(n),
+            jnp.zeros(n, int),
+            jnp.repeat(jnp.asarray([1, 3, 6]), jnp.asarray([3, 3, 1]), total_repeat_length=n),
+        ]
+    ).astype(jnp.int32)
+    ext = jnp.asarray([[0, 20, 0, 30], [20, 0, 30, 0], [2, 5, 3, 9]], jnp.int32)
+    got = jax.jit(jax.vmap(_permute_maps))(g, idx, ext)
+    want = jax.vmap(lambda a, i: a[i])(g, idx)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 def test_extent_bounds_the_maps_and_resampling_equals_full_copies(laser_run):
@@ -283,10 +299,12 @@ def test_extent_bounds_the_maps_and_resampling_equals_full_copies(laser_run):
     # (A run's extent is the union over all particles ever, also those resampled away.)
     from jaxslam.fastslam._step import _mapped_extent
 
-    for t in range(3):
-        x = run.poses[t + 1 : t + 3]
-        e = np.asarray(_mapped_extent(SPEC, x, run.scans[t], run.beam_angles, params.mapping))
-        one = grid.integrate_scans(jnp.zeros((2, 90, 110)), SPEC, x, run.scans[t],
+    zero_ranges = jnp.zeros_like(run.scans[0])  # a range of 0 is a hit in the pose cell
+    for x, scan in [(run.poses[t + 1 : t + 3], run.scans[t]) for t in range(3)] + [
+        (run.poses[4:6], zero_ranges)
+    ]:
+        e = np.asarray(_mapped_extent(SPEC, x, scan, run.beam_angles, params.mapping))
+        one = grid.integrate_scans(jnp.zeros((2, 90, 110)), SPEC, x, scan,
                                    run.beam_angles, params.mapping)  # fmt: skip
         nz = np.argwhere(np.any(np.asarray(one) != 0.0, axis=0))
         lo, hi = nz.min(0), nz.max(0) + 1
@@ -387,7 +405,6 @@ def test_donated_run_updates_the_input_buffer_and_equals_plain_run(laser_run):
     a2 = fastslam.run(fastslam.init_particles(2, x0, SPEC, 6), u[:3], z[:3], key=k1,
                       params=params)  # fmt: skip
     b2 = fastslam.run(a2.particles, u[3:], z[3:], key=k2, params=params)
-    assert not a2.particles.grids.is_deleted()
     for got, want in zip(jax.tree.leaves(b), jax.tree.leaves(b2), strict=True):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 

@@ -46,6 +46,7 @@ def systematic_resample(
     return jnp.minimum(idx, n - 1).astype(jnp.int32)
 
 
+@jax.custom_batching.custom_vmap
 def _permute_maps(grids: Array, idx: Array, extent: Array) -> Array:
     """``grids[idx]`` for a non-decreasing ``idx``, in place, copying only rows ``r0:r1`` and
     columns ``c0:c1`` of each moved map (``extent``; every map is 0 outside it, so the rest of
@@ -73,6 +74,19 @@ def _permute_maps(grids: Array, idx: Array, extent: Array) -> Array:
         return jax.lax.fori_loop(0, nr * nc, tile, a)
 
     return _permute_rows((grids,), idx, copy=copy)[0]
+
+
+@_permute_maps.def_vmap
+def _permute_maps_batched(axis_size, in_batched, grids, idx, extent):
+    """Under ``vmap``, whole maps are copied (the extent is not used). The loops' trip counts
+    differ between the batch's members there, and a batched loop selects its whole carry, all
+    maps of all members, at every trip: once per moved map is the least."""
+    del extent
+    g_b, i_b, _ = in_batched
+    grids = grids if g_b else jnp.broadcast_to(grids, (axis_size, *grids.shape))
+    idx = idx if i_b else jnp.broadcast_to(idx, (axis_size, *idx.shape))
+    out = jax.vmap(lambda g, i: _permute_rows((g,), i)[0])(grids, idx)
+    return out, True
 
 
 def _copy_row(a: Array, src: Array, dst: Array) -> Array:

@@ -274,7 +274,7 @@ def _mapped_extent(
     dtype = poses.dtype
     valid = jnp.isfinite(z) & (z >= 0)
     length = jnp.where(valid, jnp.minimum(z, mapping.usable_range), 0.0)
-    live = valid & (length > 0)
+    live = valid  # a range of 0 is a hit in the pose's own cell
     phi = poses[:, 2:3] + angles[None, :]
     ex = poses[:, 0:1] + length[None, :] * jnp.cos(phi)
     ey = poses[:, 1:2] + length[None, :] * jnp.sin(phi)
@@ -700,8 +700,9 @@ def run(
             the maps are updated in the input's memory instead of a copy of the whole
             ``(N, H, W)`` stack made when the call starts (and the pages of a fresh buffer
             faulted in): less time and memory per call on large maps. ``particles`` must not be
-            used afterwards (JAX raises "Array has been deleted"). Ignored under an outer
-            ``jit``. Default False.
+            used afterwards (JAX raises "Array has been deleted"), also when the call raises
+            (e.g. the ``check_extent`` error). Ignored under an outer ``jit`` or ``vmap``.
+            Default False.
 
     Example (seeds in parallel): ``jax.vmap(lambda k: run(p0, odo, scans, key=k,
     params=params))(keys)``.
