@@ -196,8 +196,8 @@ def memory(args) -> dict:
     of the rounds after the first, which compiles), on ``--memory-scans`` scans:
 
     - ``full_copy``: ``run`` without donation (it copies the input maps when it starts) and
-      resampling that copies whole maps (the set's ``extent`` set to the whole grid), as before
-      2026-12-20;
+      resampling that copies whole maps (the set's ``extent`` set to the whole grid, copied in
+      tiles; before 2026-12-20 a whole map was one copy);
     - ``donated``: ``run(..., donate=True)`` (the maps are updated in the input's buffer), whole
       maps copied on resampling;
     - ``donated_extent``: donated, and resampling copies only the ``extent`` box of the maps

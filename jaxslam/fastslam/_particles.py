@@ -47,7 +47,8 @@ class ParticleSet(eqx.Module):
         extent: ``(4,)`` int32 ``(r0, r1, c0, c1)``: every grid is 0 outside rows ``r0:r1`` and
             columns ``c0:c1`` (the cells that mapping has written to, grown by every mapped
             scan; empty, ``r0 >= r1``, for blank maps). Resampling copies only this part of a
-            map. A set built by hand with non-blank grids must say so: ``(0, H, 0, W)``.
+            map (outside ``vmap``). A set built by hand with non-blank grids must say so:
+            ``(0, H, 0, W)`` (also after ``eqx.tree_at`` on ``grids``).
     """
 
     poses: Float[Array, "num_particles 3"]

@@ -135,7 +135,8 @@ def resample(
     ``N_eff >= threshold * N`` the set (weights included) is returned as is. The grids and
     trajectories are permuted in place, copying only the particles that are replaced (no
     ``lax.cond``, no full copy of the maps; see ``_permute_rows``), and of a replaced map only
-    its part inside ``particles.extent`` (the rest is 0 in every map).
+    its part inside ``particles.extent`` (the rest is 0 in every map; under ``vmap`` whole maps,
+    see ``_permute_maps_batched``).
 
     Args:
         particles: the set, log-weights normalised or not.
