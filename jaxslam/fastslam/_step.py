@@ -272,16 +272,15 @@ def _mapped_extent(
     them; one cell of margin on each side absorbs rounding of the endpoint's arithmetic."""
     h, w = spec.shape
     dtype = poses.dtype
-    valid = jnp.isfinite(z) & (z >= 0)
+    valid = jnp.isfinite(z) & (z >= 0)  # (a range of 0 is a hit in the pose's own cell)
     length = jnp.where(valid, jnp.minimum(z, mapping.usable_range), 0.0)
-    live = valid  # a range of 0 is a hit in the pose's own cell
     phi = poses[:, 2:3] + angles[None, :]
     ex = poses[:, 0:1] + length[None, :] * jnp.cos(phi)
     ey = poses[:, 1:2] + length[None, :] * jnp.sin(phi)
     o = spec.origin.astype(dtype)
     cols = jnp.floor((jnp.concatenate([ex, poses[:, 0:1]], axis=1) - o[0]) / spec.resolution)
     rows = jnp.floor((jnp.concatenate([ey, poses[:, 1:2]], axis=1) - o[1]) / spec.resolution)
-    keep = jnp.concatenate([jnp.broadcast_to(live, ex.shape), jnp.ones_like(ex[:, :1], bool)], 1)
+    keep = jnp.concatenate([jnp.broadcast_to(valid, ex.shape), jnp.ones_like(ex[:, :1], bool)], 1)
     keep = keep & jnp.isfinite(rows) & jnp.isfinite(cols)
     big = jnp.asarray(4.0 * (h + w) + 8.0, dtype)  # far off the grid, still an exact int32
     lo_r = jnp.min(jnp.where(keep, jnp.clip(rows, -big, big), big)) - 1
@@ -290,7 +289,7 @@ def _mapped_extent(
     hi_c = jnp.max(jnp.where(keep, jnp.clip(cols, -big, big), -big)) + 2
     ext = jnp.stack([jnp.clip(lo_r, 0, h), jnp.clip(hi_r, 0, h), jnp.clip(lo_c, 0, w),
                      jnp.clip(hi_c, 0, w)]).astype(jnp.int32)  # fmt: skip
-    return jnp.where(jnp.any(live), ext, jnp.asarray([h, 0, w, 0], jnp.int32))
+    return jnp.where(jnp.any(valid), ext, jnp.asarray([h, 0, w, 0], jnp.int32))
 
 
 def _union_extent(a: Array, b: Array) -> Array:
