@@ -267,16 +267,20 @@ def test_vmap_over_particles_and_jit_match_loop(getkey):
 
 def _np_integrate(grid0, spec, pose, ranges, angles, params):
     """Oracle of integrate_scan: per-beam updates of inverse_sensor_model summed with NumPy,
-    then clamped at the touched cells."""
+    then clamped at the touched cells: hit cells to [l_min, l_max], cells only traversed (free
+    updates, which only lower a cell) at l_min."""
     g = np.array(grid0, dtype=float)
     touched = np.zeros(g.shape, bool)
+    hit = np.zeros(g.shape, bool)
     for r, a in zip(ranges, angles):
         cells, delta = grid.inverse_sensor_model(spec, pose, r, a, params)
         cells, delta = np.asarray(cells), np.asarray(delta)
         ok = delta != 0
         np.add.at(g, (cells[ok, 0], cells[ok, 1]), delta[ok])
         touched[cells[ok, 0], cells[ok, 1]] = True
-    g[touched] = np.clip(g[touched], float(params.l_min), float(params.l_max))
+        hit[cells[delta > 0, 0], cells[delta > 0, 1]] = True
+    g[touched] = np.maximum(g[touched], float(params.l_min))
+    g[hit] = np.minimum(g[hit], float(params.l_max))
     return g
 
 
@@ -288,7 +292,8 @@ def test_integrate_scans_many_maps_and_passes(getkey, monkeypatch):
     spec = _spec(rows=30, cols=30)
     params = grid.MappingParams(usable_range=2.0, max_range=2.4, l_min=-1.0, l_max=1.5)
     angles = jnp.linspace(-np.pi, np.pi, 13, endpoint=False)
-    grids = jax.random.uniform(getkey(), (3, 30, 30), minval=-1.2, maxval=1.2)
+    # values beyond both bounds: free cells above l_max are only lowered, not capped
+    grids = jax.random.uniform(getkey(), (3, 30, 30), minval=-1.2, maxval=2.4)
     poses = jnp.array([[1.5, 1.5, 0.3], [1.0, 2.0, 1.0], [2.2, 0.7, -2.0]])
     ranges = jax.random.uniform(getkey(), (13,), minval=0.0, maxval=2.6)
     ranges = ranges.at[2].set(jnp.nan).at[5].set(2.4)  # ignored beam, no-return beam
@@ -301,7 +306,10 @@ def test_integrate_scans_many_maps_and_passes(getkey, monkeypatch):
     for i in range(3):
         np.testing.assert_allclose(np.asarray(one_pass[i]), ref[i], atol=1e-12)
         np.testing.assert_allclose(np.asarray(many[i]), ref[i], atol=1e-12)
-    assert np.sum(np.asarray(many) != np.asarray(grids)) > 100  # the scan changed the maps
+    changed = np.asarray(many) != np.asarray(grids)
+    assert np.sum(changed) > 100  # the scan changed the maps
+    assert np.any(np.asarray(many)[changed] > 1.5)  # a free cell lowered but still above l_max
+    assert np.any(np.asarray(many)[changed] == -1.0)  # and cells clamped at l_min
     with pytest.raises(ValueError, match=r"poses must have shape \(3, 3\)"):
         grid.integrate_scans(grids, spec, poses[:2], ranges, angles, params)
     with pytest.raises(ValueError, match="grids_logodds must have shape"):

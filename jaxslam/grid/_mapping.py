@@ -11,8 +11,12 @@ cell are consecutive: a sample whose cell equals the previous sample's is droppe
 each beam update each cell at most once (exact per-beam dedupe). Different beams of one scan are
 independent updates (a cell crossed by five beams gets ``5 l_free``), as in the usual per-beam
 implementations (GMapping, OctoMap's per-ray insertion). The cell of the hit gets ``l_occ`` only
-(its own free samples are dropped). Clamping to ``[l_min, l_max]`` is applied once per scan, at
-the cells the scan touched (cost ``O(beams * K)``, not ``O(rows * cols)``).
+(its own free samples are dropped). Clamping to ``[l_min, l_max]`` is applied per scan, at the
+cells the scan touched (cost ``O(beams * K)``, not ``O(rows * cols)``): the hit cells are
+clamped to ``[l_min, l_max]``; since ``l_free < 0`` only lowers a cell, the free cells are
+clamped below, at ``l_min``. On a grid within ``[l_min, l_max]`` (every grid built here from a
+blank one) that is ``clip`` of every touched cell; a free cell of an input grid above ``l_max``
+is only lowered by its free updates, not capped.
 """
 
 from __future__ import annotations
@@ -199,12 +203,16 @@ def integrate_scan(
     angles: Float[ArrayLike, " num_beams"],
     params: MappingParams,
 ) -> Float[Array, "rows cols"]:
-    """Add one scan to a log-odds grid: ``l <- clip(l + sum_beams delta, l_min, l_max)``.
+    """Add one scan to a log-odds grid: ``l <- clip(l + sum_beams delta, l_min, l_max)`` (for a
+    grid within ``[l_min, l_max]``).
 
     ``delta`` per beam from :func:`inverse_sensor_model` (free to the hit, ``l_occ`` at the hit,
     unknown beyond; no-return beams only clear). Samples outside the grid are dropped, never
     wrapped or clipped onto the border. Clamping is applied after the whole scan, at the touched
-    cells only (a cell outside ``[l_min, l_max]`` that the scan does not touch keeps its value).
+    cells only (a cell outside ``[l_min, l_max]`` that the scan does not touch keeps its value):
+    to ``[l_min, l_max]`` at the hit cells, and at ``l_min`` at the free cells (a free update only
+    lowers a cell: the same as ``clip`` unless the input is above ``l_max`` there; see the module
+    docstring).
     This is :func:`integrate_scans` with one map.
 
     Args:
@@ -248,9 +256,10 @@ def integrate_scans(
     The samples of all beams are laid end to end (beam ``b`` has ``min(K, floor(L_b / step) +
     2)`` of them, ``L_b = min(r_b, usable_range)``) and processed ``16384`` at a time in a
     ``lax.while_loop`` whose trip count depends on the ranges only: a scan of short ranges costs
-    a fraction of ``num_beams * K`` samples. Each pass adds its samples to all maps at once with a
-    scatter into the flattened ``(num_maps * rows * cols,)`` array; a second loop clamps the
-    touched cells.
+    a fraction of ``num_beams * K`` samples. Each pass adds its samples to each map in turn with a
+    scatter into the flattened ``(num_maps * rows * cols,)`` array, then a scatter-``max`` with
+    the same indices clamps those cells at ``l_min``; the hit cells are clamped to ``[l_min,
+    l_max]`` at the end.
 
     Args:
         grids_logodds: ``(num_maps, rows, cols)`` log-odds grids of ``spec``.
@@ -392,7 +401,13 @@ def _integrate_scans(grids_logodds, spec, poses, ranges, angles, params, active)
     lo, hi = params.l_min.astype(grids.dtype), params.l_max.astype(grids.dtype)
 
     def add_one(data, i, g):
-        return g.at[samples(data, i)].add(jnp.full((size,), l_free), mode="drop")
+        # l_free < 0: a free update only lowers a cell, and max(max(x + l, lo) + l, lo) =
+        # max(x + 2 l, lo), so clamping below right after each map's pass equals one clamp after
+        # the whole scan; the same indices serve both scatters (no read of the map, no second
+        # pass over the samples).
+        idx = samples(data, i)
+        g = g.at[idx].add(jnp.full((size,), l_free), mode="drop")
+        return g.at[idx].max(jnp.full((size,), lo), mode="drop")
 
     def clamp_at(g, idx):
         vals = g.at[idx].get(mode="clip")  # dropped indices (cells_total) read some cell
@@ -400,7 +415,7 @@ def _integrate_scans(grids_logodds, spec, poses, ranges, angles, params, active)
 
     # Each pass uses beam data gathered by the previous pass (a loop-carried array: gathered in
     # the same iteration, XLA:CPU fuses the gathers into the index arithmetic, which then does
-    # not vectorise). The clamping passes recompute the indices (cheaper than keeping them).
+    # not vectorise).
     def loop(update, g):
         def body(carry):
             p, g, data = carry
@@ -411,8 +426,7 @@ def _integrate_scans(grids_logodds, spec, poses, ranges, angles, params, active)
         return jax.lax.while_loop(lambda c: c[0] < passes, body, init)[1]
 
     flat = loop(add_one, flat)
-    flat = loop(lambda data, i, g: clamp_at(g, samples(data, i)), flat)
-    flat = clamp_at(flat, end_idx)
+    flat = clamp_at(flat, end_idx)  # the hit cells (l_occ added): to [l_min, l_max]
     return flat.reshape(grids.shape)
 
 
