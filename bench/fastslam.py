@@ -3,9 +3,11 @@ and the seed study (relation error to GMapping's poses, success rate vs particle
 
 Configuration: the ``jaxslam fastslam`` command's (``cli._fastslam.fastslam_params``: GMapping's
 kernel score, 0.5 m / 0.25 rad map updates with matching in between, motion-proportional noise,
-weights ``l / (3 N)``), 180 beams, float32 maps. Two proposals side by side in one process:
-``scanmatch`` (25 hill-climbing iterations) and ``odometry`` (0 iterations: sample the motion
-model, weight by the same likelihood).
+weights ``l / (3 N)``), 180 beams, float32 maps. Proposals side by side in one process:
+``scanmatch`` (hill climbing with GMapping's stop after 5 step halvings, at most 25 iterations:
+the command's default), ``scanmatch_fixed`` (always 25 iterations: the default before
+2026-12-20) and ``odometry`` (0 iterations: sample the motion model, weight by the same
+likelihood).
 
 Memory: the particles' maps are one dense ``(N, H, W)`` float32 array (``N * H * W * 4`` bytes,
 updated and resampled in place); see ``jaxslam/fastslam/_particles.py`` for why.
@@ -13,7 +15,7 @@ updated and resampled in place); see ``jaxslam/fastslam/_particles.py`` for why.
 Parts (each writes ``bench/results/fastslam*.json``):
 
 - ``--speed`` (default): ``--speed-scans`` scans from scan 100 on a 40 m x 40 m grid around
-  their start, for each ``--particles`` count and both proposals, then ``--size-particles``
+  their start, for each ``--particles`` count and ``--speed-proposals``, then ``--size-particles``
   particles on the other ``--sizes`` (map side in metres): first call (compile + run) and the
   steady-state seconds per scan (median of ``--repeats`` further calls; each call gets a fresh
   set, made outside the timing, and donates it, as the CLI does).
@@ -68,7 +70,12 @@ def load(scans: int | None, start: int = 0):
 def make_params(fr, spec, n: int, proposal: str):
     from jaxslam.cli._fastslam import fastslam_params
 
-    return fastslam_params(fr, spec, n, iterations=25 if proposal == "scanmatch" else 0)
+    if proposal not in ("scanmatch", "scanmatch_fixed", "odometry"):
+        raise ValueError(f"unknown proposal {proposal!r}")
+    if proposal == "odometry":
+        return fastslam_params(fr, spec, n, iterations=0)
+    return fastslam_params(fr, spec, n, iterations=25,
+                           refinements=5 if proposal == "scanmatch" else None)  # fmt: skip
 
 
 def spec_square(metres: float, resolution: float, centre) -> object:
@@ -141,7 +148,7 @@ def speed(args) -> dict:
     configs += [(m, args.size_particles) for m in sizes if m != 40.0]
     for metres, n in configs:
         spec = spec_square(metres, args.resolution, centre=np.asarray(odom[0, :2]))
-        for proposal in ("scanmatch", "odometry"):
+        for proposal in args.speed_proposals.split(","):
             params = make_params(fr, spec, n, proposal)
             fp = speed_index()  # the machine's speed right before the row (it drifts)
             # as jaxslam fastslam runs: the set donated to run (a fresh one per call, made
@@ -316,6 +323,8 @@ def main() -> None:
     ap.add_argument("--resolution", type=float, default=0.05)
     ap.add_argument("--particles", default="10,30,100,300")
     ap.add_argument("--speed-scans", type=int, default=60)
+    ap.add_argument("--speed-proposals", default="scanmatch,scanmatch_fixed,odometry",
+                    help="proposals of --speed")  # fmt: skip
     ap.add_argument("--sizes", default="20,40,80", help="map sides (m) of the map-size rows")
     ap.add_argument("--size-particles", type=int, default=30, help="particles of those rows")
     ap.add_argument("--repeats", type=int, default=3, help="steady-state calls (median)")

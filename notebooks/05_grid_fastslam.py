@@ -192,9 +192,12 @@ print("wrote", plot.save(fig, os.path.join(OUT, "05_grid_fastslam.png")))
 # ## Success rate against the number of particles, for both proposals
 # The `jaxslam fastslam` command's filter settings, written out here: GMapping's kernel score,
 # map updates after 0.5 m / 0.25 rad of odometry (matching also in between), motion-proportional
-# sampling noise, weights `l / (3 N)`, 25 hill-climbing iterations (0 for the odometry proposal),
-# float32 maps, and the command's 5 cm cells with 30 m of usable range (smoke mode keeps this
-# notebook's 10 cm and 10 m). Measured at full size (2026-12-18, 600 scans, 5 seeds):
+# sampling noise, weights `l / (3 N)`, 25 hill-climbing iterations (0 for the odometry proposal;
+# the command's `--refinements none`: its default since 2026-12-20 stops the climb GMapping's
+# way, after 5 step halvings, which on the whole log gave 10/10 seeds with 30 particles too,
+# `bench/results/fastslam_study_r5.json`), float32 maps, and the command's 5 cm cells with
+# 30 m of usable range (smoke mode keeps this notebook's 10 cm and 10 m). Measured at full
+# size (2026-12-18, 600 scans, 5 seeds):
 # scan-matched 5/5, 5/5, 4/5 successes with 5, 10, 30 particles (relation error 0.065-0.086,
 # 0.054-0.080, 0.062-0.105 m: the one failure misses by 5 mm); odometry proposal 0/5 at every
 # count (0.16-0.25 m). With this notebook's 10 cm cells and 10 m of usable range instead (the

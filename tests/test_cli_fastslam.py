@@ -1,6 +1,7 @@
 """CLI tests of ``jaxslam fastslam`` options (GMapping-style updates, extent, float32)."""
 
 import json
+import types
 
 import numpy as np
 import pytest
@@ -24,7 +25,7 @@ def test_fastslam_gmapping_options_on_intel_prefix(datasets, tmp_path, capsys):
     rc = main(["fastslam", str(log), "--out", str(out), "--particles", "3", "--resolution", "0.2",
                "--max-range", "8", "--match-range", "8", "--scans", "50", "--float32",
                "--extent=-12,20,-12,20", "--update-distance", "0.5", "--update-angle", "0.25",
-               "--iterations", "8", "--json"])  # fmt: skip
+               "--iterations", "8", "--refinements", "2", "--json"])  # fmt: skip
     cap = capsys.readouterr()
     assert rc == 0, cap.err
     res = last_json(cap.out)
@@ -57,9 +58,24 @@ def test_fastslam_gmapping_options_on_intel_prefix(datasets, tmp_path, capsys):
         (["--extent=3,1,0,1"], "--extent"),
         (["--update-distance", "-1"], "--update-distance"),
         (["--ogain", "0"], "--ogain"),
+        (["--refinements", "-1"], "--refinements"),
+        (["--refinements", "five"], "--refinements"),
     ],
 )
 def test_fastslam_bad_options_are_usage_errors(flags, message, tmp_path, capsys):
     rc = main(["fastslam", str(tmp_path / "missing.log"), "--out", str(tmp_path / "o"), *flags])
     assert rc == 2
     assert message in capsys.readouterr().err
+
+
+def test_fastslam_refinements_option():
+    """--refinements: an int >= 0, or 'none' for the fixed --iterations loop; passed to the
+    parameters (GMapping's stop, default 5)."""
+    from jaxslam.cli._fastslam import _refinements, fastslam_params
+
+    assert _refinements("none") is None and _refinements("None") is None
+    assert _refinements("0") == 0 and _refinements("7") == 7
+    scans = types.SimpleNamespace(max_range=np.array([8.0]), angles=np.linspace(-1, 1, 5)[None])
+    spec = grid.GridSpec(origin=np.zeros(2), resolution=0.1, shape=(20, 20))
+    assert fastslam_params(scans, spec, 3).match_refinements == 5
+    assert fastslam_params(scans, spec, 3, refinements=None).match_refinements is None

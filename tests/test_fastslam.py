@@ -121,6 +121,89 @@ def test_match_scan_recovers_offset_and_never_worsens(laser_run, true_map):
     np.testing.assert_allclose(s0b, s0)
 
 
+def _gmapping_optimize(score, x0, step, refinements, max_iterations):
+    """Oracle: GMapping's ScanMatcher::optimize control flow in plain Python (six axis moves
+    per iteration, the best one kept if it raises the score; the step halves after an iteration
+    without a move; stop after such an iteration once the step was halved ``refinements``
+    times). Returns the pose and the number of iterations."""
+    x, s, d = np.asarray(x0, float), float(score(x0)), np.asarray(step, float)
+    halvings = iterations = 0
+    while iterations < max_iterations:
+        cands = [x + sign * d * e for sign in (1.0, -1.0) for e in np.eye(3)]
+        scores = [float(score(c)) for c in cands]
+        k = int(np.argmax(scores))
+        iterations += 1
+        if scores[k] > s:
+            x, s = cands[k], scores[k]
+            continue
+        if halvings == refinements:
+            break
+        halvings += 1
+        d = 0.5 * d
+    return x, iterations
+
+
+def test_match_scan_gmapping_stop(laser_run, true_map):
+    """refinements=R: the moves of GMapping's loop (a Python oracle), fewer iterations than the
+    fixed loop; R >= num_iterations is the fixed loop bit for bit, with the same gradients;
+    vmap equals per-pose calls."""
+    run = laser_run
+    D = grid.distance_transform(true_map > 0, resolution=RES, max_distance=1.0)
+    lf = grid.LikelihoodFieldParams(sigma_hit=0.05, max_range=run.max_range, max_distance=1.0)
+    t = 60
+    z, a = run.scans[t], run.beam_angles
+    step = jnp.array([0.05, 0.05, 0.02])
+    starts = run.poses[t + 1][None, :] + jnp.array(
+        [[0.15, -0.1, 0.05], [-0.2, 0.1, -0.04], [0.05, 0.05, 0.0]]
+    )
+    score = jax.jit(lambda x: grid.likelihood_field_log_prob(D, SPEC, x, z, a, lf))
+    match = lambda x, it, r: fastslam.match_scan(
+        D, SPEC, x, z, a, lf, step=step, num_iterations=it, refinements=r
+    )
+    used = []
+    for start in starts:
+        for r in (0, 2, 5):
+            x, s = match(start, 40, r)
+            x_ref, n_it = _gmapping_optimize(score, start, step, r, 40)
+            np.testing.assert_allclose(x[:2], x_ref[:2], atol=1e-12)
+            np.testing.assert_allclose(geometry.angle_diff(x[2], x_ref[2]), 0.0, atol=1e-12)
+            np.testing.assert_allclose(s, score(x_ref), rtol=1e-10)
+            assert float(s) >= float(score(start))
+            used.append(n_it)
+        for it in (0, 3, 12):  # R >= iterations: the fixed loop
+            fixed, same = match(start, it, None), match(start, it, it)
+            assert np.array_equal(fixed[0], same[0]) and np.array_equal(fixed[1], same[1])
+    assert min(used) < max(used) < 40  # the stop depends on the pose, before the cap
+    # vmap (each member stops on its own; the loop runs until the last one has)
+    xs, ss = jax.vmap(lambda x: match(x, 40, 2))(starts)
+    for i, start in enumerate(starts):
+        x, s_ = match(start, 40, 2)
+        np.testing.assert_allclose(xs[i], x, atol=1e-12)
+        np.testing.assert_allclose(ss[i], s_, rtol=1e-12)
+
+    # gradients: of the score in sigma_hit and of the pose in the start, as the fixed loop's
+    def loss(sigma, x0, r):
+        lf_s = eqx.tree_at(lambda p: p.sigma_hit, lf, sigma)
+        x, s = fastslam.match_scan(D, SPEC, x0, z, a, lf_s, step=step, num_iterations=12,
+                                   refinements=r)  # fmt: skip
+        return s + jnp.sum(x * jnp.array([1.0, 2.0, 3.0]))
+
+    args = (jnp.asarray(0.05), starts[0])
+    g_fixed = jax.grad(loss, argnums=(0, 1))(*args, None)
+    g_stop = jax.grad(loss, argnums=(0, 1))(*args, 12)
+    assert tree_allclose(g_stop, g_fixed, rtol=1e-12)
+    x_end = match(starts[0], 12, None)[0]  # d loss / d x0 = grad s at the end + (1, 2, 3)
+    np.testing.assert_allclose(g_stop[1], jax.grad(score)(x_end) + np.array([1.0, 2.0, 3.0]))
+    j_fixed = jax.jacfwd(lambda x0: match(x0, 12, None)[0])(starts[0])
+    j_stop = jax.jacfwd(lambda x0: match(x0, 12, 3)[0])(starts[0])
+    np.testing.assert_allclose(j_stop, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(j_fixed, np.eye(3), atol=1e-12)
+    with pytest.raises(ValueError, match="refinements must be None or an int >= 0"):
+        match(starts[0], 5, -1)
+    with pytest.raises(ValueError, match="match_refinements must be None or an int >= 0"):
+        _params(run, match_refinements=2.0)
+
+
 def test_local_distance_map_matches_scipy_edt_inside_window(laser_run, true_map):
     run = laser_run
     m = true_map

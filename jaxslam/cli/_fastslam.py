@@ -7,7 +7,8 @@ The odometry increment of each scan comes from the FLASER lines' odometry poses
 a margin (``--margin``); if the estimated path leaves it the run fails with a clear message
 naming the scan and a grid that would fit; ``--extent`` sets the grid's bounds instead (the
 drifting raw odometry of Intel spans 66 x 57 m, the building ~30 m). Defaults follow GMapping
-(:func:`fastslam_params`): kernel scan score, map updates after 0.5 m or 0.25 rad with matching
+(:func:`fastslam_params`): kernel scan score, hill climbing until GMapping's stop
+(``--refinements``, at most ``--iterations``), map updates after 0.5 m or 0.25 rad with matching
 in between, motion-proportional noise ``--motion-noise``, weights ``l / (ogain N)``;
 ``--iterations 0`` is the odometry proposal. Runs in chunks of scans (one compilation per chunk
 length) with a progress bar on stderr. ``compile_seconds`` is XLA's own compile time
@@ -38,6 +39,10 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="beams up to this range are scan-matched, m (default 15)")  # fmt: skip
     p.add_argument("--iterations", type=int, default=25,
                    help="scan-matching iterations; 0 = odometry proposal (default 25)")  # fmt: skip
+    p.add_argument("--refinements", type=_refinements, default=5,
+                   help="scan matching stops at the first iteration without a better pose once "
+                        "the step has been halved this often (GMapping's 'iterations', default "
+                        "5), or after --iterations; 'none': always --iterations")  # fmt: skip
     p.add_argument("--scorer", choices=("kernel", "field"), default="kernel",
                    help="scan score: GMapping's kernel search on the grid (default) or the "
                         "likelihood field of a local distance map")  # fmt: skip
@@ -120,8 +125,9 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         spec = grid.GridSpec(origin=np.array([ox, oy]), resolution=r, shape=shape)
     params = fastslam_params(
         fr, spec, args.particles, max_range=args.max_range, match_range=args.match_range,
-        iterations=args.iterations, scorer=args.scorer, update_distance=args.update_distance,
-        update_angle=args.update_angle, motion_noise=noise, ogain=args.ogain,
+        iterations=args.iterations, refinements=args.refinements, scorer=args.scorer,
+        update_distance=args.update_distance, update_angle=args.update_angle, motion_noise=noise,
+        ogain=args.ogain,
     )  # fmt: skip
     dtype = np.float32 if args.float32 else np.float64
     odom = odom.astype(dtype)
@@ -186,6 +192,18 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
     }
 
 
+def _refinements(text: str) -> int | None:
+    if text.strip().lower() == "none":
+        return None
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an int >= 0 or 'none', got {text!r}")
+    return value
+
+
 def _floats(flag: str, text: str, n: int) -> list[float]:
     try:
         vals = [float(v) for v in text.split(",")]
@@ -204,6 +222,7 @@ def fastslam_params(
     max_range: float = 30.0,
     match_range: float = 15.0,
     iterations: int = 25,
+    refinements: int | None = 5,
     scorer: str = "kernel",
     update_distance: float = 0.5,
     update_angle: float = 0.25,
@@ -211,8 +230,10 @@ def fastslam_params(
     ogain: float = 3.0,
 ):
     """The :class:`jaxslam.fastslam.FastSlamParams` of the command for a CARMEN laser stream
-    (GMapping's defaults: kernel score, 0.5 m / 0.25 rad updates, motion-proportional noise,
-    weights ``l / (ogain N)``; matching also between updates). Shared with ``bench/fastslam.py``.
+    (GMapping's defaults: kernel score, hill climbing with GMapping's stop after ``refinements``
+    step halvings (``None``: always ``iterations``), 0.5 m / 0.25 rad updates,
+    motion-proportional noise, weights ``l / (ogain N)``; matching also between updates).
+    Shared with ``bench/fastslam.py``.
     """
     import jax.numpy as jnp
 
@@ -226,6 +247,7 @@ def fastslam_params(
         mapping=grid.MappingParams(max_range=r_max, usable_range=max_range),
         likelihood=grid.LikelihoodFieldParams(sigma_hit=0.1, max_range=r_max),
         num_iterations=iterations,
+        match_refinements=refinements,
         match_range=match_range,
         max_distance=1.0,
         match_step=(0.1, 0.1, 0.1),

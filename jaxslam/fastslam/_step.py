@@ -79,7 +79,13 @@ class FastSlamParams(eqx.Module):
             GMapping's ``lskip``/``ogain`` do).
         occupied_threshold: a cell is an obstacle of the distance map when its log-odds is
             ``> occupied_threshold``.
-        num_iterations: static number of hill-climbing iterations (``0`` = odometry proposal).
+        num_iterations: static number of hill-climbing iterations (``0`` = odometry proposal);
+            with ``match_refinements`` the most iterations.
+        match_refinements: static; ``None`` (default): always ``num_iterations`` iterations.
+            An int ``R``: GMapping's stop (its ``iterations`` parameter, default 5): the climb
+            ends at the first iteration without a better neighbour once the step has been
+            halved ``R`` times, i.e. after ``R + 1`` iterations without a move (or after
+            ``num_iterations``). Under ``vmap`` the loop runs until every particle has stopped.
         match_range: static; beams with ``range <= match_range`` are used for matching and
             weighting, and it sets the local distance window.
         max_distance: static cap of the distance map (and the distance of endpoints off it), m.
@@ -113,7 +119,8 @@ class FastSlamParams(eqx.Module):
             ``log Ẑ`` includes the score of the ancestor choices (see
             :func:`jaxslam.fitting.fastslam_log_likelihood`). Default True.
 
-    Static fields: ``spec``'s shape and resolution, ``num_iterations``, ``match_range``,
+    Static fields: ``spec``'s shape and resolution, ``num_iterations``,
+    ``match_refinements``, ``match_range``,
     ``max_distance``, ``resample_threshold``, ``scorer``, ``kernel_size``,
     ``update_distance``, ``update_angle``, ``match_between_updates``, ``score_correction``
     (and ``mapping``'s static fields).
@@ -128,6 +135,7 @@ class FastSlamParams(eqx.Module):
     likelihood_scale: Float[Array, ""] = eqx.field(converter=_arr, default=1.0)
     occupied_threshold: Float[Array, ""] = eqx.field(converter=_arr, default=0.0)
     num_iterations: int = eqx.field(static=True, default=10)
+    match_refinements: int | None = eqx.field(static=True, default=None)
     match_range: float = eqx.field(static=True, converter=float, default=8.0)
     max_distance: float = eqx.field(static=True, converter=float, default=1.0)
     resample_threshold: float = eqx.field(static=True, converter=float, default=0.5)
@@ -166,6 +174,7 @@ class FastSlamParams(eqx.Module):
         check_value("likelihood_scale", self.likelihood_scale, lambda s: s >= 0, ">= 0")
         if not (isinstance(self.num_iterations, int) and self.num_iterations >= 0):
             raise ValueError(f"num_iterations must be an int >= 0, got {self.num_iterations!r}")
+        _check_refinements("match_refinements", self.match_refinements)
         for name in ("match_range", "max_distance"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
@@ -307,8 +316,9 @@ def match_scan(
     *,
     step: Float[ArrayLike, "3"],
     num_iterations: int,
+    refinements: int | None = None,
 ) -> tuple[Float[Array, "3"], Float[Array, ""]]:
-    """Scan matching by fixed-iteration hill climbing on the likelihood field.
+    """Scan matching by hill climbing on the likelihood field.
 
     ``s(x) = likelihood_field_log_prob(D, spec, x, z, a, params)``. Each iteration evaluates the
     current pose and its six neighbours ``x ± δ_k e_k`` (``k`` = x, y, theta) and moves to the best
@@ -324,7 +334,13 @@ def match_scan(
         angles: beam angles, sensor frame.
         params: the likelihood field model.
         step: ``(3,)`` first step ``(δx, δy, δθ)``, metres and radians.
-        num_iterations: static number of iterations (``0`` returns the start pose).
+        num_iterations: static number of iterations (``0`` returns the start pose); with
+            ``refinements``, the most iterations.
+        refinements: static; ``None``: exactly ``num_iterations`` iterations. An int ``R``:
+            GMapping's stop, after the first iteration without a move once ``δ`` has been
+            halved ``R`` times (``R + 1`` iterations without a move). The moves are the same
+            as the fixed loop's until it stops, and so are the derivatives (see
+            :attr:`FastSlamParams.match_refinements`).
 
     Returns:
         ``(pose, score)``: the matched pose (theta wrapped) and ``s`` there.
@@ -332,7 +348,7 @@ def match_scan(
     Example (one map per particle): ``jax.vmap(lambda D, x: match_scan(D, spec, x, z, a, lf,
     step=s, num_iterations=10))(dist_maps, poses)``.
 
-    Static arguments: ``num_iterations``, ``spec.resolution``, ``spec.shape``.
+    Static arguments: ``num_iterations``, ``refinements``, ``spec.resolution``, ``spec.shape``.
     """
     pose = jnp.asarray(pose)
     if pose.shape != (3,):
@@ -345,14 +361,26 @@ def match_scan(
         raise ValueError(f"step must have shape (3,), got {step.shape}")
     if not (isinstance(num_iterations, int) and num_iterations >= 0):
         raise ValueError(f"num_iterations must be an int >= 0, got {num_iterations!r}")
+    _check_refinements("refinements", refinements)
     D = jnp.asarray(dist_map).astype(dtype)
     score_fn = lambda x: grid.likelihood_field_log_prob(D, spec, x, ranges, angles, params)
-    return _hill_climb(score_fn, pose, step, num_iterations)
+    return _hill_climb(score_fn, pose, step, num_iterations, refinements)
 
 
-def _hill_climb(score_fn, pose: Array, step: Array, num_iterations: int) -> tuple[Array, Array]:
-    """Fixed-iteration hill climbing of ``score_fn`` over the 6 axis neighbours (see
-    :func:`match_scan`)."""
+def _check_refinements(name: str, value) -> None:
+    ok = value is None or (isinstance(value, int) and not isinstance(value, bool) and value >= 0)
+    if not ok:
+        raise ValueError(f"{name} must be None or an int >= 0, got {value!r}")
+
+
+def _hill_climb(
+    score_fn, pose: Array, step: Array, num_iterations: int, refinements: int | None = None
+) -> tuple[Array, Array]:
+    """Hill climbing of ``score_fn`` over the 6 axis neighbours (see :func:`match_scan`):
+    ``num_iterations`` iterations, or with ``refinements`` GMapping's stop (at most
+    ``num_iterations``)."""
+    if refinements is not None:
+        return _hill_climb_until(score_fn, pose, step, num_iterations, refinements)
     dtype = pose.dtype
     step = step.astype(dtype)
     score0 = score_fn(pose)
@@ -370,6 +398,53 @@ def _hill_climb(score_fn, pose: Array, step: Array, num_iterations: int) -> tupl
         return (x, s, d), None
 
     (x, s, _), _ = jax.lax.scan(body, (pose, score0, step), None, length=num_iterations)
+    return x.at[2].set(geometry.wrap_angle(x[2])), s
+
+
+def _hill_climb_until(
+    score_fn, pose: Array, step: Array, max_iterations: int, refinements: int
+) -> tuple[Array, Array]:
+    """:func:`_hill_climb` with GMapping's stop (``ScanMatcher::optimize``): iterate until an
+    iteration finds no better neighbour after the step has been halved ``refinements`` times
+    (so ``refinements + 1`` iterations without a move in all), or after ``max_iterations``.
+
+    A ``lax.while_loop`` (under ``vmap`` it runs until every member stops). It carries no
+    tangents: the moves are decided on ``stop_gradient`` scores, and the result is rebuilt with
+    the derivatives the fixed loop has (the same comparisons made, its output is ``pose + c ⊙
+    step`` for the accumulated multiples ``c`` of the first step, and the score is
+    ``score_fn`` there), so ``jax.grad``, ``jax.jvp`` and ``vmap`` all go through it."""
+    dtype = pose.dtype
+    step = step.astype(dtype)
+    sg = jax.lax.stop_gradient
+    eye = jnp.eye(3, dtype=dtype)
+    moves = jnp.concatenate([eye, -eye], axis=0)  # (6, 3) unit moves
+    x0, d0 = sg(pose), sg(step)
+    zero = jnp.zeros((), jnp.int32)
+
+    def cond(carry):
+        _, _, _, _, it, misses = carry
+        return (it < max_iterations) & (misses <= refinements)
+
+    def body(carry):
+        x, s, coef, scale, it, misses = carry
+        cands = x[None, :] + moves * (scale * d0)[None, :]
+        scores = sg(jax.vmap(score_fn)(cands))
+        k = jnp.argmax(scores)
+        better = scores[k] > s
+        x = jnp.where(better, cands[k], x)
+        s = jnp.where(better, scores[k], s)
+        coef = jnp.where(better, coef + scale * moves[k], coef)
+        scale = jnp.where(better, scale, 0.5 * scale)
+        return x, s, coef, scale, it + 1, misses + (~better).astype(jnp.int32)
+
+    init = (x0, sg(score_fn(x0)), jnp.zeros((3,), dtype), jnp.ones((), dtype), zero, zero)
+    x, s, coef, _, _, _ = jax.lax.while_loop(cond, body, init)
+    coef = sg(coef)
+    # Values of the loop, derivatives of pose + coef ⊙ step and of score_fn at the result.
+    lin = pose + coef * step
+    x = x + (lin - sg(lin))
+    s_at = score_fn(x)
+    s = s + (s_at - sg(s_at))
     return x.at[2].set(geometry.wrap_angle(x[2])), s
 
 
@@ -602,7 +677,7 @@ def _proposal(z_match: Array, angles: Array, params: FastSlamParams):
             )
             if params.num_iterations > 0:
                 x, _ = _hill_climb(lambda y: score(y)[0], x, params.match_step,
-                                   params.num_iterations)  # fmt: skip
+                                   params.num_iterations, params.match_refinements)  # fmt: skip
             return x, score(x)[1]
 
         propose_all = jax.vmap(propose)
@@ -623,6 +698,7 @@ def _proposal(z_match: Array, angles: Array, params: FastSlamParams):
                 lf,
                 step=params.match_step,
                 num_iterations=params.num_iterations,
+                refinements=params.match_refinements,
             )
 
         propose_all = jax.vmap(propose)
