@@ -30,6 +30,10 @@ Parts (each writes ``bench/results/fastslam*.json``):
   log's 127 m x 137 m grid), ``--size-particles`` particles, ``--memory-scans`` scans: whole
   copies (no donation, whole maps resampled), donation, donation with resampling inside the
   written extent (:func:`memory`), interleaved, least time of ``--rounds``.
+- ``--interleave``: the whole log on the command's grid, ``--size-particles`` particles, each of
+  ``--interleave-proposals`` in one process, chunk by chunk in alternating order: the steady
+  seconds of each (compilation outside the timing) and its relation error
+  (``fastslam_interleave.json``). The fairest comparison of two proposals' speeds here.
 - ``--study``: ``--seeds`` seeds x ``--study-particles`` x both proposals over the first
   ``--study-scans`` scans (default: the whole log); success = relation error (consecutive
   GMapping-matched scans, mean) <= 0.10 m and <= 2 deg.
@@ -268,6 +272,58 @@ def memory(args) -> dict:
     return dict(rows=rows)
 
 
+def interleave(args) -> dict:
+    """The whole log (or its first ``--interleave-scans``) with each of ``--interleave-proposals``
+    in one process, on the command's grid, chunk by chunk in alternating order (the machine's
+    drift hits every proposal alike); both chunk lengths are compiled before the timing. Sum of
+    the chunks' seconds per proposal, and the relation error of each."""
+    import jax
+    import jax.random as jr
+
+    from bench._common import speed_index, write_result
+    from jaxslam import fastslam, grid
+
+    fr, gm, S, odom, inc, ranges = load(args.interleave_scans)
+    # the command's default grid
+    spec = grid.spec_from_poses(np.asarray(odom), resolution=args.resolution, max_range=30.0,
+                                margin=5.0)  # fmt: skip
+    n = args.size_particles
+    names = args.interleave_proposals.split(",")
+    params = {k: make_params(fr, spec, n, k) for k in names}
+    for k in names:
+        for length in sorted({min(CHUNK, S), S % CHUNK} - {0}):
+            q = fastslam.init_particles(n, odom[0], spec, S)
+            jax.block_until_ready(fastslam.run(q, inc[:length], ranges[:length], key=jr.key(1),
+                                               params=params[k], donate=True))  # fmt: skip
+            del q
+    fp_before = speed_index()
+    sets = {k: fastslam.init_particles(n, odom[0], spec, S) for k in names}
+    keys = {k: jr.key(0) for k in names}
+    seconds = {k: 0.0 for k in names}
+    for j, c0 in enumerate(range(0, S, CHUNK)):
+        for k in names if j % 2 == 0 else names[::-1]:
+            keys[k], sub = jr.split(keys[k])
+            t0 = time.perf_counter()
+            sets[k] = fastslam.run(sets[k], inc[c0 : c0 + CHUNK], ranges[c0 : c0 + CHUNK],
+                                   key=sub, params=params[k], donate=True).particles  # fmt: skip
+            jax.block_until_ready(sets[k])
+            seconds[k] += time.perf_counter() - t0
+    rows = []
+    for k in names:
+        _, traj, _ = fastslam.best_particle(sets[k])
+        et, er, m = relation_error(np.asarray(traj), gm, S)
+        rows.append(dict(proposal=k, particles=n, scans=S, steady_s=seconds[k],
+                         ms_per_scan=1000 * seconds[k] / S, translation_mean_m=et,
+                         rotation_mean_deg=er, matched_scans=m,
+                         resamples=int(sets[k].num_resamples)))  # fmt: skip
+        print(rows[-1], flush=True)
+    out = dict(resolution=args.resolution, grid_shape=list(spec.shape), rows=rows,
+               filterpy_steps_per_s=[fp_before, speed_index()],
+               load_average=list(os.getloadavg()))  # fmt: skip
+    write_result("fastslam_interleave" + args.tag, out)
+    return out
+
+
 def study(args) -> dict:
     from bench._common import write_result
     from jaxslam import grid
@@ -334,9 +390,18 @@ def main() -> None:
     ap.add_argument("--proposals", default="scanmatch,odometry")
     ap.add_argument("--png", default=None, help="write each study map to PREFIX_*.png")
     ap.add_argument("--tag", default="", help="suffix of the result file name")
+    ap.add_argument(
+        "--interleave",
+        action="store_true",
+        help="whole log, proposals alternating chunk by chunk in one process",
+    )
+    ap.add_argument("--interleave-proposals", default="scanmatch,scanmatch_fixed")
+    ap.add_argument("--interleave-scans", type=int, default=None)
     args = ap.parse_args()
-    if not (args.speed or args.study or args.memory):
+    if not (args.speed or args.study or args.memory or args.interleave):
         args.speed = True
+    if args.interleave:
+        interleave(args)
     if args.speed:
         speed(args)
     if args.memory:

@@ -8,11 +8,13 @@ Both in float64 on GMapping's corrected poses; the two maps are compared cell by
 Run: ``python -m bench.grid_mapping [--scans 910] [--resolution 0.05] [--usable-range 30]``.
 Writes ``bench/results/grid_mapping.json``. Needs ``JAXSLAM_DATA`` (the shared datasets folder).
 
-Latest (2026-12-18, 2-core CPU in a slow phase: the NumPy baseline took 9.1 s where a quiet run
-took 3.2 s; float64): 910 scans x 180 beams, 5 cm, usable range 30 m, grid 1721 x 1716: jaxslam
-5.43 s steady (6 ms/scan; compile 2.6 s), NumPy 9.11 s in the same run; the maps agree to 3.6e-15
-in every cell. (jaxslam maps with :func:`jaxslam.grid.integrate_scans`: the samples of all beams
-end to end, 16,384 at a time, instead of 1201 per beam.)
+Latest (2026-12-20, float64): 910 scans x 180 beams, 5 cm, usable range 30 m, grid 1721 x 1716:
+jaxslam 1.16 s steady (1.3 ms/scan; compile 1.1 s), NumPy 2.54 s in the same run (2.2x); the
+maps agree to 3.6e-15 in every cell. Alternating with the previous commit (60cfd82, which
+clamped the free cells in a second pass with a gather and a scatter): 1.13 and 1.16 s against
+1.52 and 1.69 s. (2026-12-18, a slow phase of this machine: 5.43 s against NumPy's 9.11 s.)
+jaxslam maps with :func:`jaxslam.grid.integrate_scans`: the samples of all beams end to end,
+16,384 at a time, instead of 1201 per beam.
 """
 
 from __future__ import annotations
