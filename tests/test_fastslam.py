@@ -125,7 +125,8 @@ def _gmapping_optimize(score, x0, step, refinements, max_iterations):
     """Oracle: GMapping's ScanMatcher::optimize control flow in plain Python (six axis moves
     per iteration, the best one kept if it raises the score; the step halves after an iteration
     without a move; stop after such an iteration once the step was halved ``refinements``
-    times). Returns the pose and the number of iterations."""
+    times). Returns the pose and the number of iterations. The moves are tried in jaxslam's
+    order (+x, +y, +θ, -x, -y, -θ; GMapping's is ±x, ±y, ±θ): they differ only on exact ties."""
     x, s, d = np.asarray(x0, float), float(score(x0)), np.asarray(step, float)
     halvings = iterations = 0
     while iterations < max_iterations:
@@ -194,6 +195,21 @@ def test_match_scan_gmapping_stop(laser_run, true_map):
     assert tree_allclose(g_stop, g_fixed, rtol=1e-12)
     x_end = match(starts[0], 12, None)[0]  # d loss / d x0 = grad s at the end + (1, 2, 3)
     np.testing.assert_allclose(g_stop[1], jax.grad(score)(x_end) + np.array([1.0, 2.0, 3.0]))
+
+    # An early stop (R = 2): gradients in sigma_hit, the start and the first step equal those of
+    # the fixed loop run for as many iterations as the stop took (the oracle's count).
+    def loss2(sigma, x0, st, it, r):
+        lf_s = eqx.tree_at(lambda p: p.sigma_hit, lf, sigma)
+        x, s = fastslam.match_scan(D, SPEC, x0, z, a, lf_s, step=st, num_iterations=it,
+                                   refinements=r)  # fmt: skip
+        return s + jnp.sum(x * jnp.array([1.0, 2.0, 3.0]))
+
+    n_it = _gmapping_optimize(score, starts[0], step, 2, 40)[1]
+    assert 3 <= n_it < 40
+    g2 = jax.grad(loss2, argnums=(0, 1, 2))(jnp.asarray(0.05), starts[0], step, 40, 2)
+    g2_fixed = jax.grad(loss2, argnums=(0, 1, 2))(jnp.asarray(0.05), starts[0], step, n_it, None)
+    assert np.any(np.asarray(g2[2]) != 0)  # the result depends on the step
+    assert tree_allclose(g2, g2_fixed, rtol=1e-10, atol=1e-12)
     j_fixed = jax.jacfwd(lambda x0: match(x0, 12, None)[0])(starts[0])
     j_stop = jax.jacfwd(lambda x0: match(x0, 12, 3)[0])(starts[0])
     np.testing.assert_allclose(j_stop, np.eye(3), atol=1e-12)

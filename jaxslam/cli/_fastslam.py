@@ -187,6 +187,8 @@ def _run(args: argparse.Namespace, ctx: Context) -> dict[str, Any]:
         "peak_memory_mb": peak_mb,
         "best_particle": int(best),
         "updates": updates,
+        "iterations": int(args.iterations),
+        "refinements": args.refinements,
         "grid_shape": [int(H), int(W)],
         "map_megabytes": args.particles * H * W * item / 1e6,
     }

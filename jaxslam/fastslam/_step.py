@@ -440,11 +440,12 @@ def _hill_climb_until(
     init = (x0, sg(score_fn(x0)), jnp.zeros((3,), dtype), jnp.ones((), dtype), zero, zero)
     x, s, coef, _, _, _ = jax.lax.while_loop(cond, body, init)
     coef = sg(coef)
-    # Values of the loop, derivatives of pose + coef ⊙ step and of score_fn at the result.
+    # Values of the loop, derivatives of pose + coef ⊙ step and of score_fn at the result (a
+    # non-finite value is passed on as the fixed loop does, not turned into NaN by inf - inf).
     lin = pose + coef * step
-    x = x + (lin - sg(lin))
+    x = x + jnp.where(jnp.isfinite(lin), lin - sg(lin), jnp.zeros_like(lin))
     s_at = score_fn(x)
-    s = s + (s_at - sg(s_at))
+    s = s + jnp.where(jnp.isfinite(s_at), s_at - sg(s_at), jnp.zeros_like(s_at))
     return x.at[2].set(geometry.wrap_angle(x[2])), s
 
 

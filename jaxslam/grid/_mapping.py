@@ -46,6 +46,8 @@ class MappingParams(eqx.Module):
     Attributes:
         l_occ: log-odds added to the hit cell (> 0); default ``log(0.7 / 0.3) = 0.847``.
         l_free: log-odds added to a traversed cell (< 0); default ``log(0.4 / 0.6) = -0.405``.
+            The signs are checked on concrete values only; the clamping of
+            :func:`integrate_scans` relies on ``l_free < 0`` (a traced value is not checked).
         l_min, l_max: clamping bounds, ``l_min < 0 < l_max``; default ``-2`` and ``3.5`` (OctoMap's
             0.12 / 0.97 probabilities), so a cell can change its mind after a few scans.
         max_range: the sensor's "no return" code: a reading ``r >= max_range`` has no hit and only
@@ -208,11 +210,11 @@ def integrate_scan(
 
     ``delta`` per beam from :func:`inverse_sensor_model` (free to the hit, ``l_occ`` at the hit,
     unknown beyond; no-return beams only clear). Samples outside the grid are dropped, never
-    wrapped or clipped onto the border. Clamping is applied after the whole scan, at the touched
-    cells only (a cell outside ``[l_min, l_max]`` that the scan does not touch keeps its value):
-    to ``[l_min, l_max]`` at the hit cells, and at ``l_min`` at the free cells (a free update only
-    lowers a cell: the same as ``clip`` unless the input is above ``l_max`` there; see the module
-    docstring).
+    wrapped or clipped onto the border. The result is clamped as after the whole scan, at the
+    touched cells only (a cell outside ``[l_min, l_max]`` that the scan does not touch keeps its
+    value): to ``[l_min, l_max]`` at the hit cells, and at ``l_min`` at the free cells (a free
+    update only lowers a cell: the same as ``clip`` unless the input is above ``l_max`` there;
+    see the module docstring).
     This is :func:`integrate_scans` with one map.
 
     Args:
