@@ -146,8 +146,8 @@ def _gmapping_optimize(score, x0, step, refinements, max_iterations):
 
 def test_match_scan_gmapping_stop(laser_run, true_map):
     """refinements=R: the moves of GMapping's loop (a Python oracle), fewer iterations than the
-    fixed loop; R >= num_iterations is the fixed loop bit for bit, with the same gradients;
-    vmap equals per-pose calls."""
+    cap; refinements=None: the oracle's fixed-count loop; gradients equal central finite
+    differences (the moves held, as no comparison flips); vmap equals per-pose calls."""
     run = laser_run
     D = grid.distance_transform(true_map > 0, resolution=RES, max_distance=1.0)
     lf = grid.LikelihoodFieldParams(sigma_hit=0.05, max_range=run.max_range, max_distance=1.0)
@@ -161,19 +161,24 @@ def test_match_scan_gmapping_stop(laser_run, true_map):
     match = lambda x, it, r: fastslam.match_scan(
         D, SPEC, x, z, a, lf, step=step, num_iterations=it, refinements=r
     )
+
+    def check(x, s, x_ref):
+        np.testing.assert_allclose(x[:2], x_ref[:2], atol=1e-12)
+        np.testing.assert_allclose(geometry.angle_diff(x[2], x_ref[2]), 0.0, atol=1e-12)
+        np.testing.assert_allclose(s, score(x_ref), rtol=1e-10)
+
     used = []
     for start in starts:
         for r in (0, 2, 5):
             x, s = match(start, 40, r)
             x_ref, n_it = _gmapping_optimize(score, start, step, r, 40)
-            np.testing.assert_allclose(x[:2], x_ref[:2], atol=1e-12)
-            np.testing.assert_allclose(geometry.angle_diff(x[2], x_ref[2]), 0.0, atol=1e-12)
-            np.testing.assert_allclose(s, score(x_ref), rtol=1e-10)
+            check(x, s, x_ref)
             assert float(s) >= float(score(start))
             used.append(n_it)
-        for it in (0, 3, 12):  # R >= iterations: the fixed loop
-            fixed, same = match(start, it, None), match(start, it, it)
-            assert np.array_equal(fixed[0], same[0]) and np.array_equal(fixed[1], same[1])
+        for it in (0, 3, 12):  # no stop: exactly `it` iterations
+            x_ref, n_it = _gmapping_optimize(score, start, step, 10**9, it)
+            assert n_it == it
+            check(*match(start, it, None), x_ref)
     assert min(used) < max(used) < 40  # the stop depends on the pose, before the cap
     # vmap (each member stops on its own; the loop runs until the last one has)
     xs, ss = jax.vmap(lambda x: match(x, 40, 2))(starts)
@@ -182,38 +187,32 @@ def test_match_scan_gmapping_stop(laser_run, true_map):
         np.testing.assert_allclose(xs[i], x, atol=1e-12)
         np.testing.assert_allclose(ss[i], s_, rtol=1e-12)
 
-    # gradients: of the score in sigma_hit and of the pose in the start, as the fixed loop's
-    def loss(sigma, x0, r):
-        lf_s = eqx.tree_at(lambda p: p.sigma_hit, lf, sigma)
-        x, s = fastslam.match_scan(D, SPEC, x0, z, a, lf_s, step=step, num_iterations=12,
-                                   refinements=r)  # fmt: skip
-        return s + jnp.sum(x * jnp.array([1.0, 2.0, 3.0]))
-
-    args = (jnp.asarray(0.05), starts[0])
-    g_fixed = jax.grad(loss, argnums=(0, 1))(*args, None)
-    g_stop = jax.grad(loss, argnums=(0, 1))(*args, 12)
-    assert tree_allclose(g_stop, g_fixed, rtol=1e-12)
-    x_end = match(starts[0], 12, None)[0]  # d loss / d x0 = grad s at the end + (1, 2, 3)
-    np.testing.assert_allclose(g_stop[1], jax.grad(score)(x_end) + np.array([1.0, 2.0, 3.0]))
-
-    # An early stop (R = 2): gradients in sigma_hit, the start and the first step equal those of
-    # the fixed loop run for as many iterations as the stop took (the oracle's count).
-    def loss2(sigma, x0, st, it, r):
+    # gradients in sigma_hit, the start pose and the first step, against central differences
+    def loss(sigma, x0, st, it, r):
         lf_s = eqx.tree_at(lambda p: p.sigma_hit, lf, sigma)
         x, s = fastslam.match_scan(D, SPEC, x0, z, a, lf_s, step=st, num_iterations=it,
                                    refinements=r)  # fmt: skip
         return s + jnp.sum(x * jnp.array([1.0, 2.0, 3.0]))
 
-    n_it = _gmapping_optimize(score, starts[0], step, 2, 40)[1]
-    assert 3 <= n_it < 40
-    g2 = jax.grad(loss2, argnums=(0, 1, 2))(jnp.asarray(0.05), starts[0], step, 40, 2)
-    g2_fixed = jax.grad(loss2, argnums=(0, 1, 2))(jnp.asarray(0.05), starts[0], step, n_it, None)
-    assert np.any(np.asarray(g2[2]) != 0)  # the result depends on the step
-    assert tree_allclose(g2, g2_fixed, rtol=1e-10, atol=1e-12)
-    j_fixed = jax.jacfwd(lambda x0: match(x0, 12, None)[0])(starts[0])
-    j_stop = jax.jacfwd(lambda x0: match(x0, 12, 3)[0])(starts[0])
-    np.testing.assert_allclose(j_stop, np.eye(3), atol=1e-12)
-    np.testing.assert_allclose(j_fixed, np.eye(3), atol=1e-12)
+    args = [jnp.asarray(0.05), starts[0], step]
+    for it, r in ((40, 2), (12, None)):
+        g = jax.grad(loss, argnums=(0, 1, 2))(*args, it, r)
+        for n, arg in enumerate(args):
+            flat = np.atleast_1d(np.asarray(arg, float))
+            fd = []
+            for k in range(flat.size):
+                e = np.zeros_like(flat)
+                e[k] = 1e-6
+                shift = lambda d: [*args[:n], jnp.asarray((flat + d).reshape(np.shape(arg))),
+                                   *args[n + 1:]]  # fmt: skip
+                fd.append((loss(*shift(e), it, r) - loss(*shift(-e), it, r)) / 2e-6)
+            np.testing.assert_allclose(np.atleast_1d(g[n]), fd, rtol=1e-5, atol=1e-6)
+        assert np.any(np.asarray(g[2]) != 0)  # the result depends on the step
+    x_end = match(starts[0], 12, None)[0]  # d loss / d x0 = grad s at the end + (1, 2, 3)
+    g = jax.grad(loss, argnums=1)(*args, 12, None)
+    np.testing.assert_allclose(g, jax.grad(score)(x_end) + np.array([1.0, 2.0, 3.0]))
+    j = jax.jacfwd(lambda x0: match(x0, 12, 3)[0])(starts[0])
+    np.testing.assert_allclose(j, np.eye(3), atol=1e-12)
     with pytest.raises(ValueError, match="refinements must be None or an int >= 0"):
         match(starts[0], 5, -1)
     with pytest.raises(ValueError, match="match_refinements must be None or an int >= 0"):

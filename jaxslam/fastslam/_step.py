@@ -324,7 +324,8 @@ def match_scan(
     current pose and its six neighbours ``x ± δ_k e_k`` (``k`` = x, y, theta) and moves to the best
     one if it raises ``s``; otherwise ``δ <- δ / 2`` (GMapping's ``ScanMatcher::optimize``). The
     result never scores below the start: ``s(x*) >= s(x0)``. Derivative-free, so it does not need
-    the piecewise-bilinear field to be smooth; not differentiable (an argmax).
+    the piecewise-bilinear field to be smooth. The moves are discrete (an argmax); derivatives
+    are those of ``x* = x0 + c ⊙ step`` and ``s(x*)`` with the moves held fixed.
 
     Args:
         dist_map: distance map of the grid ``spec`` (:func:`jaxslam.grid.distance_transform`).
@@ -338,9 +339,8 @@ def match_scan(
             ``refinements``, the most iterations.
         refinements: static; ``None``: exactly ``num_iterations`` iterations. An int ``R``:
             GMapping's stop, after the first iteration without a move once ``δ`` has been
-            halved ``R`` times (``R + 1`` iterations without a move). The moves are the same
-            as the fixed loop's until it stops, and so are the derivatives (see
-            :attr:`FastSlamParams.match_refinements`).
+            halved ``R`` times (``R + 1`` iterations without a move). The moves are those of
+            the ``None`` loop until it stops (see :attr:`FastSlamParams.match_refinements`).
 
     Returns:
         ``(pose, score)``: the matched pose (theta wrapped) and ``s`` there.
@@ -377,42 +377,19 @@ def _hill_climb(
     score_fn, pose: Array, step: Array, num_iterations: int, refinements: int | None = None
 ) -> tuple[Array, Array]:
     """Hill climbing of ``score_fn`` over the 6 axis neighbours (see :func:`match_scan`):
-    ``num_iterations`` iterations, or with ``refinements`` GMapping's stop (at most
-    ``num_iterations``)."""
-    if refinements is not None:
-        return _hill_climb_until(score_fn, pose, step, num_iterations, refinements)
-    dtype = pose.dtype
-    step = step.astype(dtype)
-    score0 = score_fn(pose)
-    eye = jnp.eye(3, dtype=dtype)
-
-    def body(carry, _):
-        x, s, d = carry
-        cands = x[None, :] + jnp.concatenate([d[None, :] * eye, -d[None, :] * eye], axis=0)
-        scores = jax.vmap(score_fn)(cands)
-        k = jnp.argmax(scores)
-        better = scores[k] > s
-        x = jnp.where(better, cands[k], x)
-        s = jnp.where(better, scores[k], s)
-        d = jnp.where(better, d, 0.5 * d)
-        return (x, s, d), None
-
-    (x, s, _), _ = jax.lax.scan(body, (pose, score0, step), None, length=num_iterations)
-    return x.at[2].set(geometry.wrap_angle(x[2])), s
-
-
-def _hill_climb_until(
-    score_fn, pose: Array, step: Array, max_iterations: int, refinements: int
-) -> tuple[Array, Array]:
-    """:func:`_hill_climb` with GMapping's stop (``ScanMatcher::optimize``): iterate until an
-    iteration finds no better neighbour after the step has been halved ``refinements`` times
-    (so ``refinements + 1`` iterations without a move in all), or after ``max_iterations``.
+    ``num_iterations`` iterations, or with ``refinements`` GMapping's stop
+    (``ScanMatcher::optimize``): iterate until an iteration finds no better neighbour after the
+    step has been halved ``refinements`` times (so ``refinements + 1`` iterations without a
+    move in all), or after ``num_iterations`` (``None``: the stop never fires first).
 
     A ``lax.while_loop`` (under ``vmap`` it runs until every member stops). It carries no
     tangents: the moves are decided on ``stop_gradient`` scores, and the result is rebuilt with
-    the derivatives the fixed loop has (the same comparisons made, its output is ``pose + c ⊙
-    step`` for the accumulated multiples ``c`` of the first step, and the score is
-    ``score_fn`` there), so ``jax.grad``, ``jax.jvp`` and ``vmap`` all go through it."""
+    the derivatives of the moves made (given the comparisons, the output is ``pose + c ⊙ step``
+    for the accumulated multiples ``c`` of the first step, and the score is ``score_fn``
+    there), so ``jax.grad``, ``jax.jvp`` and ``vmap`` all go through it, and reverse mode
+    stores nothing per iteration."""
+    if refinements is None:
+        refinements = num_iterations  # misses <= iterations < num_iterations: never stops early
     dtype = pose.dtype
     step = step.astype(dtype)
     sg = jax.lax.stop_gradient
@@ -423,7 +400,7 @@ def _hill_climb_until(
 
     def cond(carry):
         _, _, _, _, it, misses = carry
-        return (it < max_iterations) & (misses <= refinements)
+        return (it < num_iterations) & (misses <= refinements)
 
     def body(carry):
         x, s, coef, scale, it, misses = carry
@@ -441,7 +418,7 @@ def _hill_climb_until(
     x, s, coef, _, _, _ = jax.lax.while_loop(cond, body, init)
     coef = sg(coef)
     # Values of the loop, derivatives of pose + coef ⊙ step and of score_fn at the result (a
-    # non-finite value is passed on as the fixed loop does, not turned into NaN by inf - inf).
+    # non-finite value is passed on as it is, not turned into NaN by inf - inf).
     lin = pose + coef * step
     x = x + jnp.where(jnp.isfinite(lin), lin - sg(lin), jnp.zeros_like(lin))
     s_at = score_fn(x)
