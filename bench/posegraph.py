@@ -62,13 +62,15 @@ def main(argv=None):
 
     from bench._common import write_result
     from jaxslam import graph, io
+    from jaxslam.graph import _block_kernels, _sparse
 
-    try:  # the optional CHOLMOD host backend (graph.sparse.solve_direct uses it if importable)
-        import cholespy  # noqa: F401
-
-        backends = ["superlu", "cholespy"]
-    except ImportError:
-        backends = ["superlu"]
+    # the host factorisations of single systems (JAXSLAM_HOST_SOLVER): SciPy SuperLU always;
+    # CHOLMOD (cholespy) and the numba block Cholesky where the `fast` extra is installed
+    backends = ["superlu"]
+    if _sparse._cholespy() is not None:
+        backends.append("cholespy")
+    if _block_kernels._kernels() is not None:
+        backends.append("block")
     previous = os.environ.get("JAXSLAM_HOST_SOLVER")
     out = {}
     for name in args.graphs.split(","):

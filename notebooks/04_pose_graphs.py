@@ -13,7 +13,7 @@
 # the gauge is fixed while solving by a prior on pose 0). Three studies:
 #
 # 1. **M3500** (Olson's Manhattan world, 3500 poses, 5453 edges): sparse Gauss-Newton vs
-#    Levenberg-Marquardt (`graph.solve_sparse`, block-sparse normal equations, host SuperLU) vs
+#    Levenberg-Marquardt (`graph.solve_sparse`, block-sparse normal equations, host direct solve) vs
 #    Gauss-Seidel relaxation (`graph.relax`), F per iteration and final F against gtsam's
 #    68.95744 (`reference/posegraph.md`).
 # 2. **INTEL** (Carlone's, 1228 poses, near-singular information matrices): from the file's

@@ -3,7 +3,8 @@ problems sharing one BlockPattern (the host factorises the whole batch with a bl
 vectorised across it).
 
 Oracles: numpy.linalg.solve of the dense matrices, numpy.linalg.cholesky for the fill pattern,
-and the unbatched (SuperLU) solves of each member.
+and the unbatched solves of each member (the single-system host path: the numba block Cholesky
+with the ``fast`` extra, else CHOLMOD or SuperLU).
 """
 
 import equinox as eqx
@@ -51,7 +52,7 @@ def test_vmapped_direct_solve_equals_dense_and_isolates_a_failed_member():
         if b != 3:
             ref = np.linalg.solve(np.asarray(Hb.todense()), np.asarray(g[b]).reshape(-1))
             np.testing.assert_allclose(np.asarray(sol.x[b]).reshape(-1), ref, rtol=1e-10)
-            single = _single_direct(Hb, g[b])  # the unbatched SuperLU path
+            single = _single_direct(Hb, g[b])  # the unbatched host path
             np.testing.assert_allclose(np.asarray(sol.x[b]), np.asarray(single.x), rtol=1e-10)
             assert float(sol.residual_norm[b]) < 1e-10 * float(jnp.linalg.norm(g[b]))
 
@@ -125,6 +126,117 @@ def test_compiled_block_cholesky_equals_numpy_and_isolates_failures(monkeypatch)
     x3, _, ok3 = sym.solve_batch(diag, off, b)
     np.testing.assert_array_equal(x3, x2)
     np.testing.assert_array_equal(ok3, ok2)
+
+
+def test_zero_right_hand_sides_are_not_factorised(monkeypatch):
+    """A member with b = 0 gets x = 0 (exact, ok) without a factorisation, even where its H
+    could not be factorised; the others are solved as in the whole batch (both host codes)."""
+    from jaxslam.graph import _block_kernels
+
+    pattern, H, g = _pattern_and_systems(5, seed=8)
+    diag, off, b = np.array(H.diag), np.array(H.off), np.array(g)
+    sym = pattern.block_cholesky()
+    ref_x, _, ref_ok = sym.solve_batch_numpy(diag, off, b)
+    assert ref_ok.all()
+    diag[3, 4] -= 1e3 * np.eye(3)  # member 3 indefinite: it would fail if factorised
+    b[[1, 3]] = 0.0
+    seen = []
+    real = sym.solve_batch_numpy
+    monkeypatch.setattr(
+        sym, "solve_batch_numpy", lambda d, o, r: seen.append(("numpy", len(d))) or real(d, o, r)
+    )
+    backends = ["numpy"]
+    if _block_kernels._kernels() is not None:
+        backends.append("compiled")
+        real_c = _block_kernels.Schedule.solve_batch
+        monkeypatch.setattr(
+            _block_kernels.Schedule,
+            "solve_batch",
+            lambda self, d, o, r: seen.append(("compiled", len(d))) or real_c(self, d, o, r),
+        )
+    for backend in backends:
+        monkeypatch.setenv("JAXSLAM_BLOCK_CHOLESKY", "numpy" if backend == "numpy" else "")
+        seen.clear()
+        x, rn, ok = sym.solve_batch(diag, off, b)
+        np.testing.assert_array_equal(ok, True)
+        np.testing.assert_array_equal(x[[1, 3]], 0.0)
+        np.testing.assert_array_equal(rn[[1, 3]], 0.0)
+        np.testing.assert_allclose(x[[0, 2, 4]], ref_x[[0, 2, 4]], rtol=1e-10, atol=1e-13)
+        assert seen == [(backend, 3)]  # only the three live members were factorised
+    b[:] = 0.0  # nothing to factorise at all
+    x, rn, ok = sym.solve_batch(diag, off, b)
+    assert ok.all() and not x.any() and not rn.any()
+
+
+def test_chunked_and_threaded_factorisation_equals_the_whole_batch(monkeypatch):
+    pytest.importorskip("numba")
+    from jaxslam.graph import _block_kernels
+
+    pattern, H, g = _pattern_and_systems(7, seed=9)
+    diag, off, b = np.array(H.diag), np.array(H.off), np.asarray(g)
+    diag[5, 2] -= 1e3 * np.eye(3)  # member 5 indefinite
+    sym = pattern.block_cholesky()
+    sched = _block_kernels.Schedule(sym)
+    x0, rn0, ok0 = sym.solve_batch_numpy(diag, off, b)
+    np.testing.assert_array_equal(ok0, [True] * 5 + [False, True])
+    slot_bytes = 72 * sym.num_slots
+    # chunks of 1 (the single-system kernels), 2 and 3 members, on one and on two threads
+    for chunk, per_thread in [(1, 8), (2, 8), (3, 8), (1, 1), (2, 1), (10, 1)]:
+        monkeypatch.setattr(_block_kernels, "_CHUNK_BYTES", chunk * slot_bytes)
+        monkeypatch.setattr(_block_kernels, "_MIN_PER_THREAD", per_thread)
+        x, rn, ok = sched.solve_batch(diag, off, b)
+        np.testing.assert_array_equal(ok, ok0)
+        np.testing.assert_allclose(x, x0, rtol=1e-10, atol=1e-13)
+        np.testing.assert_array_equal(np.isinf(rn), ~ok0)
+
+
+def test_single_system_host_backends_agree_and_fail_alike(monkeypatch):
+    """The single-system host factorisations (``JAXSLAM_HOST_SOLVER``): the numba block
+    Cholesky (the default with the ``fast`` extra), CHOLMOD and SuperLU give the dense solve,
+    and report an indefinite or non-finite matrix; a zero right-hand side is solved by x = 0."""
+    from jaxslam.graph import _block_kernels, _sparse
+
+    pattern, H, g = _pattern_and_systems(1, seed=10)
+    H1 = jax.tree.map(lambda a: a[0], H)
+    host = pattern.host_direct()
+    diag, off, b = (np.asarray(a) for a in (H1.diag, H1.off, g[0]))
+    ref = np.linalg.solve(np.asarray(H1.todense()), b.reshape(-1))
+    backends = ["superlu"]
+    kinds = {"superlu": "SuperLU", "cholespy": "_CholmodFactor", "block": "_BlockFactor"}
+    if _sparse._cholespy() is not None:
+        backends.append("cholespy")
+    if _block_kernels._kernels() is not None:
+        backends.append("block")
+        monkeypatch.delenv("JAXSLAM_HOST_SOLVER", raising=False)
+        monkeypatch.delenv("JAXSLAM_BLOCK_CHOLESKY", raising=False)
+        assert _sparse._host_solver() == "block"  # the default where numba is installed
+    bad = diag.copy()
+    bad[4] -= 1e3 * np.eye(3)
+    nan = off.copy()
+    nan[1, 2, 0] = np.nan
+    for backend in backends:
+        monkeypatch.setenv("JAXSLAM_HOST_SOLVER", backend)
+        host._last = None
+        xs, rns, oks = host.solve_many(diag, off, np.stack([b, 0 * b, -2 * b]))
+        assert type(host._last[1]).__name__ == kinds[backend]
+        np.testing.assert_array_equal(oks, True)
+        np.testing.assert_allclose(xs[0].reshape(-1), ref, rtol=1e-10)
+        np.testing.assert_array_equal(xs[1], 0.0)
+        np.testing.assert_allclose(xs[2].reshape(-1), -2 * ref, rtol=1e-10)
+        assert rns[1] == 0.0 and rns[0] < 1e-10 * np.abs(b).sum()
+        for d, o in ((bad, off), (diag, nan)):
+            if backend == "superlu" and d is bad:
+                continue  # SuperLU's LU solves an indefinite matrix (no failure to report)
+            x, rn, ok = host.solve(d, o, b)
+            assert not ok and np.isinf(rn), backend
+            np.testing.assert_array_equal(np.asarray(x), 0.0)
+    monkeypatch.setenv("JAXSLAM_HOST_SOLVER", "mumps")
+    with pytest.raises(ValueError, match="JAXSLAM_HOST_SOLVER='mumps'"):
+        _sparse._host_solver()
+    monkeypatch.setenv("JAXSLAM_HOST_SOLVER", "block")
+    monkeypatch.setenv("JAXSLAM_BLOCK_CHOLESKY", "numpy")
+    with pytest.raises(RuntimeError, match="needs numba"):
+        _sparse._host_solver()
 
 
 @pytest.fixture(scope="module")

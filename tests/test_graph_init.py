@@ -141,6 +141,13 @@ def _gtsam_diag_graph(g):
     return fg
 
 
+def _gtsam_values(poses):
+    v = gtsam.Values()
+    for k, p in enumerate(poses):
+        v.insert(k, gtsam.Pose2(*p))
+    return v
+
+
 def _gtsam_lago(g):
     fg = _gtsam_diag_graph(g)
     o = gtsam.lago.initializeOrientations(fg)
@@ -260,6 +267,20 @@ def test_lm_from_lago_reaches_intel_optimum_and_beats_mitb_reference(datasets):
                                  pattern=pattern)  # fmt: skip
         assert bool(sol.converged), name
         assert float(sol.final_error) <= bound, (name, float(sol.final_error))
+        if name == "input_MITb_g2o.g2o":
+            # reference/posegraph.md lists 262.66397 as MITb's best known F; gtsam confirms the
+            # lower optimum: its error at these poses is our F, and its own LM from the same
+            # LAGO start (gtsam's protocol: a prior on pose 0) stops at the same F (measured
+            # 20.603474, 15 iterations; gtsam's lago.initialize rejects MITb's full covariances)
+            fg, _ = gtsam.readG2o(str(datasets / "posegraph" / name), False)
+            vals = lambda P: _gtsam_values(np.asarray(P))
+            F = float(sol.final_error)
+            assert fg.error(vals(sol.poses)) == pytest.approx(F, rel=1e-9)
+            wp = gtsam.NonlinearFactorGraph(fg)
+            sig = gtsam.noiseModel.Diagonal.Variances(np.array([1e-6, 1e-6, 1e-8]))
+            wp.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*np.asarray(poses[0])), sig))
+            res = gtsam.LevenbergMarquardtOptimizer(wp, vals(poses)).optimize()
+            assert fg.error(res) == pytest.approx(F, rel=1e-6)
 
 
 # --- bad input ---

@@ -8,6 +8,10 @@ holding ``L_kk⁻¹``), written as loops: the NumPy version's cost is per-level 
 levels, a few dozen NumPy calls each, on FR079), not arithmetic, and here the whole factorisation
 is one call whose inner loops run over the batch (contiguous, vectorised by LLVM).
 
+Single systems (the default host factorisation of ``solve_direct`` outside ``vmap``, see
+``_sparse._host_solver``) use kernels of their own on storage ``W (num_slots, 9)`` with the 3x3
+operations unrolled: the batch kernels with a batch of one ran 4-10x slower.
+
 Kernels are compiled on first use and cached on disk (``cache=True``: numba's ``__pycache__``
 next to ``_block_kernels_numba.py``), so a fresh install pays the compilation once.
 """
@@ -20,6 +24,10 @@ import numpy as np
 
 _ENV = "JAXSLAM_BLOCK_CHOLESKY"
 _MIN_PER_THREAD = 8  # members per thread below which one thread does the whole batch
+#: Factor storage per kernel call (bytes): a batch is factorised in chunks whose ``W`` stays about
+#: this size, so that the chunks of both threads sit in the shared L3 cache (FR079, 64 systems on
+#: 2 threads: chunks of 16 took 6-9 ms against 11-12 ms for halves of 32, 2026-12-20).
+_CHUNK_BYTES = 4 << 20
 
 
 def _cores() -> int:
@@ -52,6 +60,9 @@ def _kernels():
                 "factor": nbk.factor,
                 "solve": nbk.solve,
                 "residual": nbk.residual,
+                "scatter1": nbk.scatter1,
+                "factor1": nbk.factor1,
+                "solve1": nbk.solve1,
             }
     return _CACHE["k"]
 
@@ -96,33 +107,77 @@ class Schedule:
     def solve_batch(self, diag, off, b):
         """As :meth:`._sparse._BlockCholesky.solve_batch`, compiled: ``(x, ‖Hx − b‖₂, ok)``.
 
-        A batch of at least ``2 · _MIN_PER_THREAD`` members is split into contiguous parts
-        solved on one thread each (up to the usable cores; the kernels release the GIL, and the
-        XLA computation waits for this callback, so the cores are otherwise idle)."""
+        The batch is factorised in chunks of about ``_CHUNK_BYTES`` of factor storage each (one
+        member at a time, with the single-system kernels, when even two would exceed it); with at
+        least ``2 · _MIN_PER_THREAD`` members the chunks are shared among threads (up to the
+        usable cores; the kernels release the GIL, and the XLA computation waits for this
+        callback, so the cores are otherwise idle)."""
         diag = np.ascontiguousarray(diag, np.float64)
         off = np.ascontiguousarray(off, np.float64)
         b = np.ascontiguousarray(b, np.float64)
         if off.shape[1] == 0:
             off = np.zeros((diag.shape[0], 0, 3, 3))
         B = diag.shape[0]
-        parts = min(_cores(), B // _MIN_PER_THREAD)
-        if parts < 2:
-            return self._solve_part(diag, off, b)
-        bounds = np.linspace(0, B, parts + 1).astype(int)
-        from concurrent.futures import ThreadPoolExecutor
+        chunk = max(1, min(B, _CHUNK_BYTES // (72 * self.num_slots)))
+        bounds = list(range(0, B, chunk)) + [B]
+        pieces = list(zip(bounds[:-1], bounds[1:]))
+        run = lambda lh: self._solve_part(*(a[lh[0] : lh[1]] for a in (diag, off, b)))
+        threads = min(_cores(), B // _MIN_PER_THREAD, len(pieces))
+        if threads < 2:
+            outs = [run(lh) for lh in pieces]
+        else:
+            from concurrent.futures import ThreadPoolExecutor
 
-        with ThreadPoolExecutor(parts) as ex:
-            outs = list(
-                ex.map(
-                    lambda lo_hi: self._solve_part(
-                        *(a[lo_hi[0] : lo_hi[1]] for a in (diag, off, b))
-                    ),
-                    zip(bounds[:-1], bounds[1:]),
-                )
-            )
+            with ThreadPoolExecutor(threads) as ex:
+                outs = list(ex.map(run, pieces))
         return tuple(np.concatenate(z) for z in zip(*outs))
 
+    def factor_one(self, diag, off):
+        """Factorise one system, ``diag (N, 3, 3)``, ``off (P, 3, 3)``: ``(W, ok)`` with ``W``
+        the single-system factor storage ``(num_slots, 9)`` and ``ok`` whether every pivot was
+        positive and finite (and the input finite)."""
+        k = _kernels()
+        diag = np.ascontiguousarray(diag, np.float64)
+        off = np.ascontiguousarray(off, np.float64).reshape(-1, 3, 3)
+        W = k["scatter1"](diag, off, self.order, self.pair_slot, self.pair_flip, self.num_slots)
+        ok = k["factor1"](
+            W, self.cols, self.lptr, self.offs, self.orow, self.ocol, self.optr,
+            self.ua, self.ub, self.ut, self.uptr,
+        )  # fmt: skip
+        ok = bool(ok) and bool(np.all(np.isfinite(diag))) and bool(np.all(np.isfinite(off)))
+        return W, ok
+
+    def solve_one(self, W, b):
+        """``x (N, 3)`` with ``H x = b`` from :meth:`factor_one`'s storage."""
+        return _kernels()["solve1"](
+            W, np.ascontiguousarray(b, np.float64), self.order, self.cols, self.lptr,
+            self.offs, self.orow, self.ocol, self.optr,
+        )  # fmt: skip
+
+    def residual_one(self, diag, off, x, b):
+        """``(‖H x − b‖₂, ‖H‖₁ ‖x‖₁ + ‖b‖₁)`` of one system (the backward-error test's terms)."""
+        rn, denom = _kernels()["residual"](
+            np.ascontiguousarray(diag, np.float64)[None],
+            np.ascontiguousarray(off, np.float64).reshape(1, -1, 3, 3),
+            self.rows, self.pcols,
+            np.ascontiguousarray(x, np.float64)[None],
+            np.ascontiguousarray(b, np.float64)[None],
+        )  # fmt: skip
+        return float(rn[0]), float(denom[0])
+
     def _solve_part(self, diag, off, b):
+        if diag.shape[0] == 1:  # one member: the single-system kernels
+            W, ok = self.factor_one(diag[0], off[0])
+            x = self.solve_one(W, b[0]) if ok else np.zeros_like(b[0])
+            ok = ok and bool(np.all(np.isfinite(x)))
+            x = x if ok else np.zeros_like(x)
+            rn, denom = self.residual_one(diag[0], off[0], x, b[0])
+            ok = ok and rn <= 1e-8 * max(denom, np.finfo(float).tiny)
+            return (
+                (x if ok else np.zeros_like(x))[None],
+                np.array([rn if ok else np.inf]),
+                (np.array([ok])),
+            )
         k = _kernels()
         W = k["scatter"](diag, off, self.order, self.pair_slot, self.pair_flip, self.num_slots)
         ok = k["factor"](

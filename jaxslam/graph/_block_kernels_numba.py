@@ -182,3 +182,128 @@ def residual(diag, off, rows, cols, x, rhs):
         rn[b] = np.sqrt(s2)
         denom[b] = amax * xa + ba
     return rn, denom
+
+
+# -- one system (no batch axis): factor storage ``W (num_slots, 9)``, a 3x3 block per row -------
+
+
+@jit
+def scatter1(diag, off, order, pair_slot, pair_flip, num_slots):
+    """:func:`scatter` for one system: ``diag (N, 3, 3)``, ``off (P, 3, 3)`` → ``W (num_slots,
+    9)`` (row-major 3x3 blocks)."""
+    W = np.zeros((num_slots, 9))
+    for k in range(diag.shape[0]):
+        n = order[k]
+        for r in range(3):
+            for c in range(3):
+                W[k, 3 * r + c] = diag[n, r, c]
+    for p in range(off.shape[0]):
+        s = pair_slot[p]
+        for r in range(3):
+            for c in range(3):
+                W[s, 3 * r + c] = off[p, c, r] if pair_flip[p] else off[p, r, c]
+    return W
+
+
+@jit
+def sub_abt1(W, t, a, b):
+    """``W[t] -= W[a] W[b]ᵀ`` on row-major 3x3 blocks, unrolled."""
+    a0, a1, a2, a3, a4, a5, a6, a7, a8 = (
+        W[a, 0], W[a, 1], W[a, 2], W[a, 3], W[a, 4], W[a, 5], W[a, 6], W[a, 7], W[a, 8]
+    )  # fmt: skip
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = (
+        W[b, 0], W[b, 1], W[b, 2], W[b, 3], W[b, 4], W[b, 5], W[b, 6], W[b, 7], W[b, 8]
+    )  # fmt: skip
+    W[t, 0] -= a0 * b0 + a1 * b1 + a2 * b2
+    W[t, 1] -= a0 * b3 + a1 * b4 + a2 * b5
+    W[t, 2] -= a0 * b6 + a1 * b7 + a2 * b8
+    W[t, 3] -= a3 * b0 + a4 * b1 + a5 * b2
+    W[t, 4] -= a3 * b3 + a4 * b4 + a5 * b5
+    W[t, 5] -= a3 * b6 + a4 * b7 + a5 * b8
+    W[t, 6] -= a6 * b0 + a7 * b1 + a8 * b2
+    W[t, 7] -= a6 * b3 + a7 * b4 + a8 * b5
+    W[t, 8] -= a6 * b6 + a7 * b7 + a8 * b8
+
+
+@jit
+def factor1(W, cols, lptr, offs, orow, ocol, optr, ua, ub, ut, uptr):
+    """:func:`factor` for one system (``W (num_slots, 9)``, in place); returns whether every
+    pivot was positive and finite. Same schedule and arithmetic, the 3x3 operations unrolled
+    (the batch kernels' innermost loop over a batch of one cost 4-10x more)."""
+    ok = True
+    for lv in range(lptr.shape[0] - 1):
+        for q in range(lptr[lv], lptr[lv + 1]):  # 3x3 pivots: L_kk⁻¹
+            k = cols[q]
+            t0 = W[k, 0]
+            g0 = t0 > 0.0 and np.isfinite(t0)
+            l00 = np.sqrt(t0 if g0 else 1.0)
+            l10 = W[k, 3] / l00
+            l20 = W[k, 6] / l00
+            t1 = W[k, 4] - l10 * l10
+            g1 = t1 > 0.0 and np.isfinite(t1)
+            l11 = np.sqrt(t1 if g1 else 1.0)
+            l21 = (W[k, 7] - l20 * l10) / l11
+            t2 = W[k, 8] - l20 * l20 - l21 * l21
+            g2 = t2 > 0.0 and np.isfinite(t2)
+            l22 = np.sqrt(t2 if g2 else 1.0)
+            if not (g0 and g1 and g2):
+                ok = False
+            m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+            m10 = -l10 * m00 / l11
+            m21 = -l21 * m11 / l22
+            m20 = -(l20 * m00 + l21 * m10) / l22
+            W[k, 0], W[k, 1], W[k, 2] = m00, 0.0, 0.0
+            W[k, 3], W[k, 4], W[k, 5] = m10, m11, 0.0
+            W[k, 6], W[k, 7], W[k, 8] = m20, m21, m22
+        for q in range(optr[lv], optr[lv + 1]):  # L_ik = H_ik L_kk⁻ᵀ; H_ii -= L_ik L_ikᵀ
+            s, k, i = offs[q], ocol[q], orow[q]
+            m00, m10, m11, m20, m21, m22 = W[k, 0], W[k, 3], W[k, 4], W[k, 6], W[k, 7], W[k, 8]
+            for r in range(3):
+                h0, h1, h2 = W[s, 3 * r], W[s, 3 * r + 1], W[s, 3 * r + 2]
+                W[s, 3 * r] = h0 * m00
+                W[s, 3 * r + 1] = h0 * m10 + h1 * m11
+                W[s, 3 * r + 2] = h0 * m20 + h1 * m21 + h2 * m22
+            sub_abt1(W, i, s, s)
+        for q in range(uptr[lv], uptr[lv + 1]):  # H_ab -= L_ak L_bkᵀ (fill included)
+            sub_abt1(W, ut[q], ua[q], ub[q])
+    return ok
+
+
+@jit
+def solve1(W, rhs, order, cols, lptr, offs, orow, ocol, optr):
+    """:func:`solve` for one system: ``rhs (N, 3)`` → ``x (N, 3)`` from ``W (num_slots, 9)``."""
+    N = rhs.shape[0]
+    y = np.empty((N, 3))
+    for k in range(N):
+        for r in range(3):
+            y[k, r] = rhs[order[k], r]
+    nlev = lptr.shape[0] - 1
+    for lv in range(nlev):
+        for q in range(lptr[lv], lptr[lv + 1]):
+            k = cols[q]
+            y0, y1, y2 = y[k, 0], y[k, 1], y[k, 2]
+            y[k, 0] = W[k, 0] * y0
+            y[k, 1] = W[k, 3] * y0 + W[k, 4] * y1
+            y[k, 2] = W[k, 6] * y0 + W[k, 7] * y1 + W[k, 8] * y2
+        for q in range(optr[lv], optr[lv + 1]):
+            s, k, i = offs[q], ocol[q], orow[q]
+            for r in range(3):
+                y[i, r] -= (
+                    W[s, 3 * r] * y[k, 0] + W[s, 3 * r + 1] * y[k, 1] + W[s, 3 * r + 2] * y[k, 2]
+                )
+    for lv in range(nlev - 1, -1, -1):
+        for q in range(optr[lv], optr[lv + 1]):
+            s, k, i = offs[q], ocol[q], orow[q]
+            for c in range(3):
+                y[k, c] -= W[s, c] * y[i, 0] + W[s, 3 + c] * y[i, 1] + W[s, 6 + c] * y[i, 2]
+        for q in range(lptr[lv], lptr[lv + 1]):
+            k = cols[q]
+            s0, s1, s2 = y[k, 0], y[k, 1], y[k, 2]
+            y[k, 0] = W[k, 0] * s0 + W[k, 3] * s1 + W[k, 6] * s2
+            y[k, 1] = W[k, 4] * s1 + W[k, 7] * s2
+            y[k, 2] = W[k, 8] * s2
+    x = np.empty((N, 3))
+    for k in range(N):
+        for r in range(3):
+            x[order[k], r] = y[k, r]
+    return x

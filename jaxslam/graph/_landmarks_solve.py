@@ -331,8 +331,8 @@ def solve_landmarks(
     whitened residual), assembles ``H = JᵀJ`` and ``g = Jᵀr`` on the block pattern of
     :func:`landmark_pattern` (pose-pose, pose-landmark and landmark-landmark blocks; a landmark
     is a 3-coordinate node with a dummy third coordinate) and solves ``(H + λI) δ = −g``
-    (``λ = 0`` for GN) with :func:`sparse.solve_direct` (host SuperLU, fill-reducing ordering
-    computed once per pattern) or :func:`sparse.solve_pcg`. Update: gtsam's retraction,
+    (``λ = 0`` for GN) with :func:`sparse.solve_direct` (host sparse factorisation, fill-reducing
+    ordering computed once per pattern) or :func:`sparse.solve_pcg`. Update: gtsam's retraction,
     ``x ∘ Expmap(δ)`` for a pose (``δ`` in the body frame) and ``l + δ`` for a landmark, so the
     linear systems, the damping and hence the iterates are gtsam's up to rounding (on Victoria
     Park from the EKF-SLAM estimate both take 7 iterations to F 2339.2196). The LM schedule

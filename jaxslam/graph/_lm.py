@@ -143,7 +143,11 @@ def gauss_newton_loop(
     def body(s: LoopState) -> LoopState:
         H, g = linearise(s.x)
         A = damp(H, s.lam, mode="identity") if solver == "lm" else H
-        delta, ok = linear_solve(A, -g)
+        # Under vmap the loop runs until every member has stopped, and the stopped members'
+        # results are discarded: a zero right-hand side lets the host skip their factorisations
+        # (x = 0 solves it exactly; PCG stops at once).
+        stopped = s.done | (s.num_steps >= max_steps)
+        delta, ok = linear_solve(A, jnp.where(stopped, c(0.0), -g))
         new = retract(s.x, delta)
         new_cost = cost(new)
         ok = ok & jnp.isfinite(new_cost)

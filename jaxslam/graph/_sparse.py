@@ -13,14 +13,14 @@ Vectors (``g``, ``b``, ``x``, ``v``) have shape ``(num_poses, 3)``, one row per 
 Solvers:
 - :func:`solve_pcg`: preconditioned conjugate gradient in JAX (``lax.while_loop``, block-Jacobi
   preconditioner), jit/vmap/grad-able.
-- :func:`solve_direct`: a sparse LU (SciPy SuperLU with diagonal pivoting on the symmetric
-  matrix) on the host through ``jax.pure_callback``; the fill-reducing ordering and the
-  scalar CSC layout are computed once per pattern and reused, and the last factorisation is
-  reused by the adjoint solve of a gradient. SciPy is imported lazily (only this solver needs it).
-  With the optional ``cholespy`` package importable, the host factorisation is CHOLMOD's
-  Cholesky instead. Under ``jax.vmap`` the host gets the whole batch in one call and factorises
-  it with a block Cholesky vectorised across the batch (:class:`_BlockCholesky`: ordering, fill
-  and elimination-tree levels computed once per pattern).
+- :func:`solve_direct`: a sparse direct factorisation on the host through ``jax.pure_callback``:
+  the block Cholesky of :class:`_BlockCholesky` (ordering, fill and elimination-tree levels
+  computed once per pattern) compiled with the optional ``numba`` (the ``fast`` extra), else
+  CHOLMOD through the optional ``cholespy``, else SciPy's SuperLU on a scalar layout computed
+  once per pattern (``JAXSLAM_HOST_SOLVER`` picks one). The last factorisation is reused by the
+  adjoint solve of a gradient. SciPy is imported lazily (only this solver needs it). Under
+  ``jax.vmap`` the host gets the whole batch in one call and factorises it with the block
+  Cholesky vectorised across the batch.
 
 Both go through ``jax.lax.custom_linear_solve`` (symmetric), so derivatives are implicit: the
 tangent/adjoint of ``x = H⁻¹ b`` is another solve with the same ``H`` (``x̄ ↦ b̄ = H⁻¹ x̄``,
@@ -532,18 +532,66 @@ def solve_pcg(
     return SparseSolution(x=x, num_steps=k, residual_norm=res, converged=ok)
 
 
-def _cholespy():
-    """The optional ``cholespy`` module (CHOLMOD), or ``None``: used by the host direct solve
-    when importable, unless the environment sets ``JAXSLAM_HOST_SOLVER=superlu``."""
+_HOST_SOLVERS = ("block", "cholespy", "superlu")
+
+
+def _host_solver() -> str:
+    """The host factorisation of single systems: ``JAXSLAM_HOST_SOLVER`` if set (``block``,
+    ``cholespy`` or ``superlu``), else the first available of ``block`` (the numba block
+    Cholesky, the ``fast`` extra, unless ``JAXSLAM_BLOCK_CHOLESKY=numpy``), ``cholespy``
+    (CHOLMOD, the ``fast`` extra) and ``superlu`` (SciPy). A requested backend that is not
+    installed is a ``RuntimeError``; an unknown name a ``ValueError``."""
     import os
 
-    if os.environ.get("JAXSLAM_HOST_SOLVER", "").lower() == "superlu":
-        return None
+    from . import _block_kernels
+
+    want = os.environ.get("JAXSLAM_HOST_SOLVER", "").strip().lower()
+    if want not in ("",) + _HOST_SOLVERS:
+        raise ValueError(
+            f"JAXSLAM_HOST_SOLVER={want!r}: expected one of {', '.join(_HOST_SOLVERS)} (or unset)"
+        )
+    has_block = _block_kernels.available()
+    has_cholmod = _cholespy() is not None
+    if want == "block" and not has_block:
+        raise RuntimeError(
+            "JAXSLAM_HOST_SOLVER=block needs numba (pip install 'jaxslam[fast]') and "
+            "JAXSLAM_BLOCK_CHOLESKY unset"
+        )
+    if want == "cholespy" and not has_cholmod:
+        raise RuntimeError(
+            "JAXSLAM_HOST_SOLVER=cholespy needs cholespy (pip install 'jaxslam[fast]')"
+        )
+    if want:
+        return want
+    return "block" if has_block else "cholespy" if has_cholmod else "superlu"
+
+
+def _cholespy():
+    """The optional ``cholespy`` module (CHOLMOD), or ``None``."""
     try:
         import cholespy
     except ImportError:
         return None
     return cholespy
+
+
+class _BlockFactor:
+    """A single-system block Cholesky factor (:meth:`._block_kernels.Schedule.factor_one`)."""
+
+    def __init__(self, schedule, diag, off):
+        self._s = schedule
+        self._diag, self._off = diag, off
+        self.W, self.ok = schedule.factor_one(diag, off)
+
+    def solve_checked(self, b):
+        """``(x, ‖Hx − b‖₂, ok)`` for one right-hand side ``b (N, 3)``, with the normwise
+        backward-error test (``x = 0`` where it fails)."""
+        x = self._s.solve_one(self.W, b) if self.ok else np.zeros(b.shape)
+        ok = self.ok and bool(np.all(np.isfinite(x)))
+        x = x if ok else np.zeros_like(x)
+        rn, denom = self._s.residual_one(self._diag, self._off, x, b)
+        ok = ok and rn <= 1e-8 * max(denom, np.finfo(float).tiny)
+        return (x if ok else np.zeros_like(x)), (rn if ok else np.inf), ok
 
 
 class _CholmodFactor:
@@ -566,8 +614,9 @@ class _CholmodFactor:
 
 
 class _HostDirect:
-    """Host state of the direct solver for one pattern: a fill-reducing ordering and the
-    scalar CSC layout of the permuted full symmetric matrix, computed once; the last LU."""
+    """Host state of the direct solver of single systems for one pattern: a fill-reducing
+    ordering and the scalar CSC layout of the permuted full symmetric matrix (for CHOLMOD and
+    SuperLU), computed once; the last factor (any backend, see :func:`_host_solver`)."""
 
     def __init__(self, pattern: BlockPattern):
         import scipy.sparse as sp
@@ -608,33 +657,50 @@ class _HostDirect:
         self.q = q
         self.n = n
         self.fill = int(lu.L.nnz + lu.U.nnz)
-        self._last: tuple[np.ndarray, object] | None = None
+        self._pattern = pattern
+        self._last: tuple[np.ndarray, object, str] | None = None
         self._lock = threading.Lock()
 
     def factor(self, diag: np.ndarray, off: np.ndarray):
+        """The factor of one system (the last one is kept and reused for equal values): a
+        :class:`_BlockFactor`, a CHOLMOD or SuperLU factor (see :func:`_host_solver`), or
+        ``None`` where the factorisation failed; and the CSC values."""
+        backend = _host_solver()
         vals = np.concatenate([diag.reshape(-1), off.reshape(-1)]).astype(np.float64)
         data = vals[self.src]
         with self._lock:
-            if self._last is not None and np.array_equal(self._last[0], data):
-                return self._last[1], data
-        A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
-        chol = _cholespy()
-        try:
-            if not np.all(np.isfinite(data)):
-                raise RuntimeError("non-finite matrix")
-            if chol is not None:  # optional CHOLMOD backend (supernodal Cholesky)
-                lu = _CholmodFactor(chol, self.n, self.indptr, self.indices, data)
-            else:
-                lu = self._spla.splu(
-                    A,
-                    permc_spec="NATURAL",
-                    diag_pivot_thresh=0.0,
-                    options={"SymmetricMode": True},
-                )
-        except (RuntimeError, ValueError):  # SuperLU: singular; CHOLMOD: not positive definite
-            lu = None
+            last = self._last
+        if last is not None and last[2] == backend and np.array_equal(last[0], data):
+            return last[1], data
+        if backend == "block":
+            from . import _block_kernels
+
+            bc = self._pattern.block_cholesky()
+            if bc._schedule is None:
+                bc._schedule = _block_kernels.Schedule(bc)
+            lu = _BlockFactor(
+                bc._schedule,
+                np.ascontiguousarray(diag, np.float64),
+                np.ascontiguousarray(off, np.float64),
+            )
+        else:
+            A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+            try:
+                if not np.all(np.isfinite(data)):
+                    raise RuntimeError("non-finite matrix")
+                if backend == "cholespy":  # CHOLMOD's supernodal Cholesky
+                    lu = _CholmodFactor(_cholespy(), self.n, self.indptr, self.indices, data)
+                else:
+                    lu = self._spla.splu(
+                        A,
+                        permc_spec="NATURAL",
+                        diag_pivot_thresh=0.0,
+                        options={"SymmetricMode": True},
+                    )
+            except (RuntimeError, ValueError):  # SuperLU: singular; CHOLMOD: not pos. definite
+                lu = None
         with self._lock:
-            self._last = (data, lu)
+            self._last = (data, lu, backend)
         return lu, data
 
     def solve(self, diag, off, b):
@@ -643,16 +709,28 @@ class _HostDirect:
 
     def solve_many(self, diag, off, bs):
         """Solve ``H x_k = b_k`` for a stack ``bs`` (K, ...) of right-hand sides with one
-        factorisation of ``H``; returns ``(x (K, ...), residual norms (K,), ok (K,))``."""
+        factorisation of ``H``; returns ``(x (K, ...), residual norms (K,), ok (K,))``. A
+        right-hand side that is exactly zero gets ``x = 0`` (exact, ``ok``); if all are, ``H``
+        is not factorised."""
         bs = np.asarray(bs)
         K = bs.shape[0]
+        xs, rns, oks = np.zeros(bs.shape), np.zeros(K), np.ones(K, bool)
+        live = [k for k in range(K) if np.any(bs[k] != 0)]
+        if not live:
+            return xs, rns, oks
         lu, data = self.factor(np.asarray(diag), np.asarray(off))
         if lu is None:
-            return np.zeros_like(bs), np.full(K, np.inf), np.zeros(K, bool)
+            for k in live:
+                rns[k], oks[k] = np.inf, False
+            return xs, rns, oks
+        if isinstance(lu, _BlockFactor):
+            for k in live:
+                x, rns[k], oks[k] = lu.solve_checked(np.asarray(bs[k], np.float64).reshape(-1, 3))
+                xs[k] = x.reshape(bs.shape[1:])
+            return xs, rns, oks
         A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
         anorm = float(abs(A).sum(axis=0).max()) if A.nnz else 0.0
-        xs, rns, oks = np.empty_like(bs), np.empty(K), np.empty(K, bool)
-        for k in range(K):
+        for k in live:
             bf = bs[k].reshape(-1).astype(np.float64)
             y = lu.solve(bf[self.q])
             x = np.empty_like(y)
@@ -673,31 +751,38 @@ def solve_direct(
 ) -> SparseSolution:
     """Solve ``H x = b`` (``H`` SPD) by a sparse direct factorisation on the host.
 
-    Optional backend: when the ``cholespy`` package (CHOLMOD) is importable, the host
-    factorisation is CHOLMOD's supernodal Cholesky of the same permuted matrix instead of
-    SuperLU (measured 1.5x faster on city10000's 30 000 unknowns; SciPy SuperLU stays the
-    fallback; ``JAXSLAM_HOST_SOLVER=superlu`` forces it). A non-positive-definite ``H`` then
-    fails (``converged = False``) where SuperLU's LU could still solve an indefinite one.
-
-    The system is permuted by a minimum-degree ordering (SuperLU's ``MMD_AT_PLUS_A``, computed
-    once per pattern from the structure) and factorised by SciPy's ``splu`` with diagonal pivots
-    (``SymmetricMode``; for SPD ``H`` that is ``LDLᵀ`` in LU form) through ``jax.pure_callback``;
-    the CSC layout is a precomputed gather, so a call costs one numeric factorisation and two
-    triangular solves. The host computes in float64 and returns ``b``'s dtype. Differentiable in
-    ``H`` and ``b`` (forward and reverse) through ``jax.lax.custom_linear_solve``: the adjoint
-    solve reuses the forward factorisation.
+    Host factorisation of one system (``JAXSLAM_HOST_SOLVER=block|cholespy|superlu`` picks
+    one; by default the first that is installed, in that order):
+    - ``block``: the block Cholesky of the pattern (``pattern.block_cholesky()``: a minimum-degree
+      ordering of the poses, the block fill and the elimination tree, computed once per
+      pattern), compiled with ``numba`` (the ``fast`` extra). On city10000's 30 000 unknowns its
+      numeric factorisation took 20-37 ms against 87-139 ms for CHOLMOD's analysis and
+      factorisation in the same process (2026-12-20).
+    - ``cholespy``: CHOLMOD's supernodal Cholesky (the ``fast`` extra) of the permuted scalar
+      matrix.
+    - ``superlu``: SciPy's ``splu`` with diagonal pivots (``SymmetricMode``; for SPD ``H`` that
+      is ``LDLᵀ`` in LU form) of the matrix permuted by a minimum-degree ordering (SuperLU's
+      ``MMD_AT_PLUS_A``, computed once per pattern). It can solve an indefinite ``H`` that the
+      two Cholesky factorisations report as failed (``converged = False``).
+    The layouts are precomputed gathers, so a call costs one numeric factorisation and two
+    triangular solves; a right-hand side that is exactly zero gets ``x = 0`` (exact,
+    ``converged``) without one. The host computes in float64 and returns ``b``'s dtype.
+    Differentiable in ``H`` and ``b`` (forward and reverse) through
+    ``jax.lax.custom_linear_solve``: the adjoint solve reuses the forward factorisation.
 
     Under ``jax.vmap`` the host receives the whole batch in one call
     (``vmap_method="expand_dims"``) and factorises all members at once with a block Cholesky
     vectorised across the batch: a minimum-degree ordering of the poses, the block fill and the
     elimination tree's levels are computed once per pattern (``pattern.block_cholesky()``), and
     each level's 3x3 pivots, ``L_ik = H_ik L_kk⁻ᵀ`` and ``H_ij -= L_ik L_jkᵀ`` updates run over
-    (blocks × batch): compiled loops when ``numba`` is installed (the ``fast`` extra; a batch of
-    16 or more is split over the cores), else NumPy operations. Members share the symbolic
-    analysis, not the values; each member gets its own ``converged`` (a non-positive pivot or a
-    large backward error fails only that member). A batch of one uses the single-matrix host
-    path (CHOLMOD or SuperLU), and so does a batch of right-hand sides against one unbatched
-    ``H`` (factorised once, then one pair of triangular solves per right-hand side).
+    (blocks × batch): compiled loops when ``numba`` is installed (the ``fast`` extra; the batch
+    is factorised in chunks whose factor storage stays near 4 MB, shared among the cores), else
+    NumPy operations. Members share the symbolic analysis, not the values; each member gets its
+    own ``converged`` (a non-positive pivot or a large backward error fails only that member).
+    Members with an exactly zero right-hand side are not factorised (``x = 0``): the solvers'
+    loops pass zeros for the members that have already stopped. A batch of one uses the
+    single-matrix host path, and so does a batch of right-hand sides against one unbatched ``H``
+    (factorised once, then one pair of triangular solves per right-hand side).
 
     Failure (singular or indefinite ``H``, non-finite values) gives ``converged = False`` and
     ``x = 0``; with ``throw=True`` it raises instead (``eqx.error_if``; not under ``vmap``).
@@ -1023,14 +1108,32 @@ class _BlockCholesky:
         With ``numba`` importable (the ``fast`` extra) the same schedule runs as compiled loops
         (:mod:`._block_kernels`; FR079, 64 systems: factorisation about 4 ms and triangular
         solves about 3 ms, against 64 ms and 17 ms in NumPy, 2026-12-20); else, or with
-        ``JAXSLAM_BLOCK_CHOLESKY=numpy``, as the NumPy code below (:meth:`solve_batch_numpy`)."""
+        ``JAXSLAM_BLOCK_CHOLESKY=numpy``, as the NumPy code below (:meth:`solve_batch_numpy`).
+
+        A member whose right-hand side is exactly zero is not factorised: ``x = 0`` solves it
+        exactly (residual 0, ``ok``), whatever its ``H``. The LM loop under ``vmap`` passes zero
+        right-hand sides for the members that have already stopped, so their factorisations
+        are skipped."""
         from . import _block_kernels
 
+        b = np.asarray(b)
+        B = b.shape[0]
+        live = np.flatnonzero(np.any(b.reshape(B, -1) != 0, axis=1))
+        x, rn, ok = np.zeros(b.shape), np.zeros(B), np.ones(B, bool)
+        if live.size == 0:
+            return x, rn, ok
+        if live.size < B:
+            diag, off, b = np.asarray(diag)[live], np.asarray(off)[live], b[live]
         if _block_kernels.available():
             if self._schedule is None:
                 self._schedule = _block_kernels.Schedule(self)
-            return self._schedule.solve_batch(diag, off, b)
-        return self.solve_batch_numpy(diag, off, b)
+            out = self._schedule.solve_batch(diag, off, b)
+        else:
+            out = self.solve_batch_numpy(diag, off, b)
+        if live.size == B:
+            return out
+        x[live], rn[live], ok[live] = out
+        return x, rn, ok
 
     def solve_batch_numpy(self, diag, off, b):
         """:meth:`solve_batch` in NumPy (one vectorised call per level and operation)."""

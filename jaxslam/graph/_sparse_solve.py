@@ -163,11 +163,12 @@ def solve_sparse(
     Each step linearises every edge at once (``vmap`` of ``jax.jacfwd`` of the one-edge
     whitened residual w.r.t. ``(x_i, x_j)``), assembles ``H = JᵀJ``, ``g = Jᵀr`` block-sparsely
     with :func:`sparse.normal_equations` on ``pattern`` (built once), and solves
-    ``(H + λI) δ = -g`` (``λ = 0`` for GN) with :func:`sparse.solve_direct` (host SuperLU) or
-    :func:`sparse.solve_pcg` (block-Jacobi CG in JAX). Update: additive in ``(x, y, θ)`` with θ
-    wrapped, as :func:`graph.solve` (it has the same minimisers as gtsam's SE(2) retraction and
-    keeps the Jacobian a plain ``jacfwd`` in the pose coordinates, so this solver and the dense
-    one share one parametrisation; iteration counts can differ from gtsam's by one).
+    ``(H + λI) δ = -g`` (``λ = 0`` for GN) with :func:`sparse.solve_direct` (a host sparse
+    Cholesky or LU) or :func:`sparse.solve_pcg` (block-Jacobi CG in JAX). Update: additive in
+    ``(x, y, θ)`` with θ wrapped, as :func:`graph.solve` (it has the same minimisers as gtsam's
+    SE(2) retraction and keeps the Jacobian a plain ``jacfwd`` in the pose coordinates, so this
+    solver and the dense one share one parametrisation; iteration counts can differ from
+    gtsam's by one).
 
     LM follows gtsam's ``LevenbergMarquardtParams`` defaults: ``λ₀ = lambda_initial``, Levenberg
     damping ``λI``, a step is accepted when the actual decrease ``ΔF`` is positive and
@@ -211,7 +212,7 @@ def solve_sparse(
         graph: the :class:`PoseGraph`.
         poses0: (num_poses, 3) initial poses ``(x, y, θ)`` (metres, radians).
         solver: ``"lm"`` (Levenberg-Marquardt) or ``"gn"`` (Gauss-Newton).
-        linear: ``"direct"`` (host sparse LU/LDLᵀ, default) or ``"pcg"``.
+        linear: ``"direct"`` (host sparse Cholesky or LU, default) or ``"pcg"``.
         max_steps: the most linear solves (accepted plus rejected steps).
         rtol, atol: relative and absolute decrease of the cost that ends the solve (gtsam's
             defaults, 1e-5 each; pass smaller values for a tighter optimum).

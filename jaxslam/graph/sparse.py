@@ -2,9 +2,10 @@
 
 ``H = JᵀJ`` and ``g = Jᵀr`` assembled as 3×3 blocks on a fixed pattern (built once on the host),
 a matrix-free product, block-Jacobi preconditioned CG in JAX, and a host sparse direct solve
-(SciPy SuperLU through ``jax.pure_callback``, with ``lax.custom_linear_solve`` so gradients are
-an adjoint solve; under ``jax.vmap`` the host factorises the whole batch at once with a block
-Cholesky vectorised across it, on a symbolic analysis shared by the pattern). ``assemble``
+(through ``jax.pure_callback``, with ``lax.custom_linear_solve`` so gradients are an adjoint
+solve: a block Cholesky on a symbolic analysis shared by the pattern, compiled with the optional
+``numba``, else CHOLMOD or SciPy's SuperLU; under ``jax.vmap`` the host factorises the whole
+batch at once with the block Cholesky vectorised across it). ``assemble``
 builds the matrix from arbitrary per-edge 6x6 blocks (e.g. exact Hessians). See
 ``bench/sparse_solve.py`` and ``bench/posegraph_batch.py`` for measured times.
 """
