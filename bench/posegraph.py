@@ -2,18 +2,19 @@
 
 Protocol (/work/shared/reference/posegraph.md): start from the file's vertices, a prior on the
 first pose with variances (1e-6, 1e-6, 1e-8), default parameters (relative and absolute error
-decrease 1e-5; gtsam: multifrontal Cholesky, COLAMD; jaxslam: host SuperLU with a minimum-degree
-ordering computed once per pattern, ``linear="direct"``). F is reported without the prior.
+decrease 1e-5; gtsam: multifrontal Cholesky, COLAMD; jaxslam: ``linear="direct"``, the host
+sparse factorisation with its ordering computed once per pattern). F is reported without the
+prior.
 Timing: the graph, gtsam's values and the block pattern are built outside it; after the first
 calls (jaxslam's compile: its first call minus its median), ``--repeats`` interleaved rounds of
 one gtsam ``optimize()`` and one jaxslam solve per host backend, each ending in
 ``block_until_ready``; each figure is the least wall time over the rounds (``steady_s``; the
 median is kept as ``median_s``), and the host factor cache is cleared before every call.
 
-Host factorisation: SciPy SuperLU (``jaxslam`` keys) and, when the optional ``cholespy`` package
-(CHOLMOD; the ``fast`` extra) is importable, CHOLMOD as well (``jaxslam_cholespy`` keys), each
-selected with ``JAXSLAM_HOST_SOLVER`` in this one process. With ``cholespy`` installed, CHOLMOD
-is what ``graph.solve_sparse`` uses by default.
+Host factorisation, selected with ``JAXSLAM_HOST_SOLVER`` in this one process: SciPy SuperLU
+(``jaxslam`` keys) and, where the ``fast`` extra is installed, CHOLMOD (``jaxslam_cholespy``
+keys) and the numba block Cholesky (``jaxslam_block`` keys), which is what ``graph.solve_sparse``
+uses by default when numba is importable.
 
 Latest (2026-12-20 15:43, 2 cores, no other jobs, 5 interleaved rounds; ratio = jaxslam time /
 gtsam time): M3500 LM gtsam 146 ms vs SuperLU 106 ms (0.72) / CHOLMOD 118 ms (0.80), GN 138 vs
@@ -69,7 +70,7 @@ def main(argv=None):
     backends = ["superlu"]
     if _sparse._cholespy() is not None:
         backends.append("cholespy")
-    if _block_kernels._kernels() is not None:
+    if _block_kernels.available():
         backends.append("block")
     previous = os.environ.get("JAXSLAM_HOST_SOLVER")
     out = {}

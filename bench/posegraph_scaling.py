@@ -8,7 +8,8 @@ pose 0 with variances (1e-6, 1e-6, 1e-8), GN with default tolerances (1e-5 relat
 decrease). Time per iteration = the median steady solve time / the number of linear solves
 (jaxslam ``num_steps``; gtsam ``iterations()`` — both count every linearise + solve); jaxslam
 compile time is reported apart. The block pattern is built outside the timing. jaxslam's
-linear solver is the host SuperLU (``linear="direct"``), the default.
+linear solver is the host direct solve (``linear="direct"``, the default; the numba block
+Cholesky where the ``fast`` extra is installed, else CHOLMOD or SuperLU).
 
 Run: ``python -m bench.posegraph_scaling [--sizes 100,300,1000,3000,10000]``. Needs JAXSLAM_DATA
 (or --data). Writes ``bench/results/posegraph_scaling.json``.

@@ -128,9 +128,10 @@ def test_compiled_block_cholesky_equals_numpy_and_isolates_failures(monkeypatch)
     np.testing.assert_array_equal(ok3, ok2)
 
 
-def test_zero_right_hand_sides_are_not_factorised(monkeypatch):
-    """A member with b = 0 gets x = 0 (exact, ok) without a factorisation, even where its H
-    could not be factorised; the others are solved as in the whole batch (both host codes)."""
+def test_skipped_members_are_not_factorised(monkeypatch):
+    """``skip`` members (the LM loop's stopped ones) get x = 0 (ok) without a factorisation,
+    even where their H could not be factorised; the others are solved as in the whole batch
+    (both host codes). A zero right-hand side is not a skip: its H is factorised and checked."""
     from jaxslam.graph import _block_kernels
 
     pattern, H, g = _pattern_and_systems(5, seed=8)
@@ -138,8 +139,8 @@ def test_zero_right_hand_sides_are_not_factorised(monkeypatch):
     sym = pattern.block_cholesky()
     ref_x, _, ref_ok = sym.solve_batch_numpy(diag, off, b)
     assert ref_ok.all()
-    diag[3, 4] -= 1e3 * np.eye(3)  # member 3 indefinite: it would fail if factorised
-    b[[1, 3]] = 0.0
+    diag[3, 4] -= 1e3 * np.eye(3)  # member 3 indefinite: it fails when factorised
+    skip = np.array([False, True, False, True, False])
     seen = []
     real = sym.solve_batch_numpy
     monkeypatch.setattr(
@@ -157,15 +158,22 @@ def test_zero_right_hand_sides_are_not_factorised(monkeypatch):
     for backend in backends:
         monkeypatch.setenv("JAXSLAM_BLOCK_CHOLESKY", "numpy" if backend == "numpy" else "")
         seen.clear()
-        x, rn, ok = sym.solve_batch(diag, off, b)
+        x, rn, ok = sym.solve_batch(diag, off, b, skip)
         np.testing.assert_array_equal(ok, True)
         np.testing.assert_array_equal(x[[1, 3]], 0.0)
         np.testing.assert_array_equal(rn[[1, 3]], 0.0)
         np.testing.assert_allclose(x[[0, 2, 4]], ref_x[[0, 2, 4]], rtol=1e-10, atol=1e-13)
         assert seen == [(backend, 3)]  # only the three live members were factorised
-    b[:] = 0.0  # nothing to factorise at all
-    x, rn, ok = sym.solve_batch(diag, off, b)
+        seen.clear()
+        x, rn, ok = sym.solve_batch(diag, off, 0 * b)  # zero right-hand sides, no skip
+        np.testing.assert_array_equal(ok, [True, True, True, False, True])
+        assert not x.any() and np.isinf(rn[3]) and seen == [(backend, 5)]
+    x, rn, ok = sym.solve_batch(diag, off, b, np.ones(5, bool))  # nothing to factorise
     assert ok.all() and not x.any() and not rn.any()
+    # through solve_direct: an unbatched singular H with b = 0 is reported (x = 0 is not
+    # silently accepted as a solution)
+    H0 = jax.tree.map(lambda a: a[3], eqx.tree_at(lambda m: m.diag, H, jnp.asarray(diag)))
+    assert not bool(_single_direct(H0, jnp.zeros_like(g[0])).converged)
 
 
 def test_chunked_and_threaded_factorisation_equals_the_whole_batch(monkeypatch):
@@ -193,7 +201,8 @@ def test_chunked_and_threaded_factorisation_equals_the_whole_batch(monkeypatch):
 def test_single_system_host_backends_agree_and_fail_alike(monkeypatch):
     """The single-system host factorisations (``JAXSLAM_HOST_SOLVER``): the numba block
     Cholesky (the default with the ``fast`` extra), CHOLMOD and SuperLU give the dense solve,
-    and report an indefinite or non-finite matrix; a zero right-hand side is solved by x = 0."""
+    report an indefinite or non-finite matrix and a non-finite right-hand side alike (x = 0,
+    infinite residual norm), and skip the right-hand sides they are told to."""
     from jaxslam.graph import _block_kernels, _sparse
 
     pattern, H, g = _pattern_and_systems(1, seed=10)
@@ -217,13 +226,14 @@ def test_single_system_host_backends_agree_and_fail_alike(monkeypatch):
     for backend in backends:
         monkeypatch.setenv("JAXSLAM_HOST_SOLVER", backend)
         host._last = None
-        xs, rns, oks = host.solve_many(diag, off, np.stack([b, 0 * b, -2 * b]))
+        rhs = np.stack([b, 0 * b, -2 * b, np.full_like(b, np.nan)])
+        xs, rns, oks = host.solve_many(diag, off, rhs, np.array([False, True, False, False]))
         assert type(host._last[1]).__name__ == kinds[backend]
-        np.testing.assert_array_equal(oks, True)
+        np.testing.assert_array_equal(oks, [True, True, True, False])
         np.testing.assert_allclose(xs[0].reshape(-1), ref, rtol=1e-10)
-        np.testing.assert_array_equal(xs[1], 0.0)
         np.testing.assert_allclose(xs[2].reshape(-1), -2 * ref, rtol=1e-10)
-        assert rns[1] == 0.0 and rns[0] < 1e-10 * np.abs(b).sum()
+        np.testing.assert_array_equal(xs[[1, 3]], 0.0)  # skipped; NaN right-hand side failed
+        assert rns[1] == 0.0 and np.isinf(rns[3]) and rns[0] < 1e-10 * np.abs(b).sum()
         for d, o in ((bad, off), (diag, nan)):
             if backend == "superlu" and d is bad:
                 continue  # SuperLU's LU solves an indefinite matrix (no failure to report)
@@ -233,6 +243,8 @@ def test_single_system_host_backends_agree_and_fail_alike(monkeypatch):
     monkeypatch.setenv("JAXSLAM_HOST_SOLVER", "mumps")
     with pytest.raises(ValueError, match="JAXSLAM_HOST_SOLVER='mumps'"):
         _sparse._host_solver()
+    with pytest.raises(ValueError, match="JAXSLAM_HOST_SOLVER='mumps'"):  # at trace time
+        sparse.solve_direct(H1, g[0])
     monkeypatch.setenv("JAXSLAM_HOST_SOLVER", "block")
     monkeypatch.setenv("JAXSLAM_BLOCK_CHOLESKY", "numpy")
     with pytest.raises(RuntimeError, match="needs numba"):

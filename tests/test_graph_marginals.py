@@ -122,7 +122,7 @@ def test_sparse_marginals_factorise_once(problem, monkeypatch):
 
     def counting(self, diag, off):
         fresh = self._last is None or not np.array_equal(
-            self._last[0], np.concatenate([diag.reshape(-1), off.reshape(-1)])[self.src]
+            self._last[0], np.concatenate([diag.reshape(-1), off.reshape(-1)])
         )
         calls.append(fresh)
         return factor(self, diag, off)

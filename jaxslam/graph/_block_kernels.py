@@ -107,29 +107,31 @@ class Schedule:
     def solve_batch(self, diag, off, b):
         """As :meth:`._sparse._BlockCholesky.solve_batch`, compiled: ``(x, ‖Hx − b‖₂, ok)``.
 
-        The batch is factorised in chunks of about ``_CHUNK_BYTES`` of factor storage each (one
-        member at a time, with the single-system kernels, when even two would exceed it); with at
-        least ``2 · _MIN_PER_THREAD`` members the chunks are shared among threads (up to the
-        usable cores; the kernels release the GIL, and the XLA computation waits for this
-        callback, so the cores are otherwise idle)."""
+        The batch is split into equal contiguous pieces of at most about ``_CHUNK_BYTES`` of
+        factor storage each (one member at a time, with the single-system kernels, when even two
+        would exceed it). With at least ``2 · _MIN_PER_THREAD`` members the pieces, at least one
+        per thread, are shared among threads (up to the usable cores; the kernels release the
+        GIL, and the XLA computation waits for this callback, so the cores are otherwise
+        idle)."""
         diag = np.ascontiguousarray(diag, np.float64)
         off = np.ascontiguousarray(off, np.float64)
         b = np.ascontiguousarray(b, np.float64)
         if off.shape[1] == 0:
             off = np.zeros((diag.shape[0], 0, 3, 3))
         B = diag.shape[0]
-        chunk = max(1, min(B, _CHUNK_BYTES // (72 * self.num_slots)))
-        bounds = list(range(0, B, chunk)) + [B]
-        pieces = list(zip(bounds[:-1], bounds[1:]))
+        threads = max(1, min(_cores(), B // _MIN_PER_THREAD))
+        per_chunk = max(1, _CHUNK_BYTES // (72 * self.num_slots))  # members per chunk at most
+        pieces = max(threads, -(-B // per_chunk))  # equal pieces, at least one per thread
+        bounds = np.linspace(0, B, pieces + 1).round().astype(int)
+        spans = [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
         run = lambda lh: self._solve_part(*(a[lh[0] : lh[1]] for a in (diag, off, b)))
-        threads = min(_cores(), B // _MIN_PER_THREAD, len(pieces))
         if threads < 2:
-            outs = [run(lh) for lh in pieces]
+            outs = [run(lh) for lh in spans]
         else:
             from concurrent.futures import ThreadPoolExecutor
 
             with ThreadPoolExecutor(threads) as ex:
-                outs = list(ex.map(run, pieces))
+                outs = list(ex.map(run, spans))
         return tuple(np.concatenate(z) for z in zip(*outs))
 
     def factor_one(self, diag, off):

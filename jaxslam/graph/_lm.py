@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array
 
-from ._sparse import BlockSparseMatrix, damp, matvec, solve_direct, solve_pcg
+from ._sparse import BlockSparseMatrix, _solve_direct, damp, matvec, solve_pcg
 
 _SUCCESS = int(optx.RESULTS.successful._value)
 _MAX_STEPS = int(optx.RESULTS.nonlinear_max_steps_reached._value)
@@ -132,9 +132,9 @@ def gauss_newton_loop(
     dt = x0.dtype
     c = lambda v: jnp.asarray(v, dt)
 
-    def linear_solve(A, b):
+    def linear_solve(A, b, stopped):
         if linear == "direct":
-            sol = solve_direct(A, b)
+            sol = _solve_direct(A, b, stopped)
             return sol.x, sol.converged
         sol = solve_pcg(A, b, rtol=pcg_rtol, max_steps=pcg_max_steps)
         # an inexact CG step is still a descent direction; the accept test guards it
@@ -144,10 +144,10 @@ def gauss_newton_loop(
         H, g = linearise(s.x)
         A = damp(H, s.lam, mode="identity") if solver == "lm" else H
         # Under vmap the loop runs until every member has stopped, and the stopped members'
-        # results are discarded: a zero right-hand side lets the host skip their factorisations
-        # (x = 0 solves it exactly; PCG stops at once).
+        # results are discarded: the host skips their factorisations, and PCG gets a zero
+        # right-hand side (it stops at once).
         stopped = s.done | (s.num_steps >= max_steps)
-        delta, ok = linear_solve(A, jnp.where(stopped, c(0.0), -g))
+        delta, ok = linear_solve(A, jnp.where(stopped, c(0.0), -g), stopped)
         new = retract(s.x, delta)
         new_cost = cost(new)
         ok = ok & jnp.isfinite(new_cost)

@@ -555,7 +555,7 @@ def _host_solver() -> str:
     if want == "block" and not has_block:
         raise RuntimeError(
             "JAXSLAM_HOST_SOLVER=block needs numba (pip install 'jaxslam[fast]') and "
-            "JAXSLAM_BLOCK_CHOLESKY unset"
+            "JAXSLAM_BLOCK_CHOLESKY not set to numpy"
         )
     if want == "cholespy" and not has_cholmod:
         raise RuntimeError(
@@ -614,76 +614,95 @@ class _CholmodFactor:
 
 
 class _HostDirect:
-    """Host state of the direct solver of single systems for one pattern: a fill-reducing
-    ordering and the scalar CSC layout of the permuted full symmetric matrix (for CHOLMOD and
-    SuperLU), computed once; the last factor (any backend, see :func:`_host_solver`)."""
+    """Host state of the direct solver of single systems for one pattern: the last factor (any
+    backend, see :func:`_host_solver`) and, for CHOLMOD and SuperLU, a fill-reducing ordering and
+    the scalar CSC layout of the permuted full symmetric matrix (built on their first use)."""
 
     def __init__(self, pattern: BlockPattern):
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
-
-        self._sp, self._spla = sp, spla
-        N = pattern.num_poses
-        n = 3 * N
-        k3 = np.arange(3)
-        # scalar coordinates of every stored value, in concat(diag.ravel(), off.ravel()) order
-        bi = np.concatenate([np.arange(N), pattern.rows]).astype(np.int64)
-        bj = np.concatenate([np.arange(N), pattern.cols]).astype(np.int64)
-        row = (3 * bi[:, None, None] + k3[None, :, None]) + 0 * k3[None, None, :]
-        col = (3 * bj[:, None, None] + k3[None, None, :]) + 0 * k3[None, :, None]
-        row, col = row.reshape(-1), col.reshape(-1)
-        src = np.arange(row.size)
-        nd = 9 * N
-        # the lower blocks: transposes of the off-diagonal ones
-        row, col = np.concatenate([row, col[nd:]]), np.concatenate([col, row[nd:]])
-        src = np.concatenate([src, src[nd:]])
-        # fill-reducing ordering from the structure (minimum degree on AᵀA+... via SuperLU once)
-        S = sp.csc_matrix((np.ones(row.size), (row, col)), shape=(n, n))
-        S = S + sp.identity(n, format="csc") * float(n)  # diagonally dominant: pivots stay put
-        lu = spla.splu(
-            S.tocsc(),
-            permc_spec="MMD_AT_PLUS_A",
-            diag_pivot_thresh=0.0,
-            options={"SymmetricMode": True},
-        )
-        q = np.argsort(lu.perm_c)  # A_perm[a, b] = A[q[a], q[b]]
-        qinv = np.empty_like(q)
-        qinv[q] = np.arange(n)
-        prow, pcol = qinv[row], qinv[col]
-        order = np.lexsort((prow, pcol))  # CSC: by column, then row
-        self.src = src[order]
-        self.indices = prow[order].astype(np.int32)
-        self.indptr = np.searchsorted(pcol[order], np.arange(n + 1)).astype(np.int32)
-        self.q = q
-        self.n = n
-        self.fill = int(lu.L.nnz + lu.U.nnz)
         self._pattern = pattern
-        self._last: tuple[np.ndarray, object, str] | None = None
+        self._scalar_built = False
+        self._last: tuple | None = None  # (values, factor, backend, CSC matrix or None)
         self._lock = threading.Lock()
 
+    def _scalar(self):
+        """The scalar ordering and CSC layout (SuperLU's minimum degree, computed once)."""
+        with self._lock:
+            if self._scalar_built:
+                return
+            import scipy.sparse as sp
+            import scipy.sparse.linalg as spla
+
+            pattern = self._pattern
+            self._sp, self._spla = sp, spla
+            N = pattern.num_poses
+            n = 3 * N
+            k3 = np.arange(3)
+            # scalar coordinates of every stored value, in concat(diag.ravel(), off.ravel()) order
+            bi = np.concatenate([np.arange(N), pattern.rows]).astype(np.int64)
+            bj = np.concatenate([np.arange(N), pattern.cols]).astype(np.int64)
+            row = (3 * bi[:, None, None] + k3[None, :, None]) + 0 * k3[None, None, :]
+            col = (3 * bj[:, None, None] + k3[None, None, :]) + 0 * k3[None, :, None]
+            row, col = row.reshape(-1), col.reshape(-1)
+            src = np.arange(row.size)
+            nd = 9 * N
+            # the lower blocks: transposes of the off-diagonal ones
+            row, col = np.concatenate([row, col[nd:]]), np.concatenate([col, row[nd:]])
+            src = np.concatenate([src, src[nd:]])
+            # fill-reducing ordering from the structure (minimum degree via SuperLU, once)
+            S = sp.csc_matrix((np.ones(row.size), (row, col)), shape=(n, n))
+            S = S + sp.identity(n, format="csc") * float(n)  # diagonally dominant: no pivoting
+            lu = spla.splu(
+                S.tocsc(),
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+            q = np.argsort(lu.perm_c)  # A_perm[a, b] = A[q[a], q[b]]
+            qinv = np.empty_like(q)
+            qinv[q] = np.arange(n)
+            prow, pcol = qinv[row], qinv[col]
+            order = np.lexsort((prow, pcol))  # CSC: by column, then row
+            self.src = src[order]
+            self.indices = prow[order].astype(np.int32)
+            self.indptr = np.searchsorted(pcol[order], np.arange(n + 1)).astype(np.int32)
+            self.q = q
+            self.n = n
+            self._fill = int(lu.L.nnz + lu.U.nnz)
+            self._scalar_built = True
+
+    @property
+    def fill(self) -> int:
+        """Non-zeros of SuperLU's ``L + U`` for the structure under the scalar ordering."""
+        self._scalar()
+        return self._fill
+
     def factor(self, diag: np.ndarray, off: np.ndarray):
-        """The factor of one system (the last one is kept and reused for equal values): a
-        :class:`_BlockFactor`, a CHOLMOD or SuperLU factor (see :func:`_host_solver`), or
-        ``None`` where the factorisation failed; and the CSC values."""
+        """The factor of one system, kept and reused while the values ``concat(diag.ravel(),
+        off.ravel())`` stay equal: a :class:`_BlockFactor`, a CHOLMOD or SuperLU factor (see
+        :func:`_host_solver`), or ``None`` where the factorisation failed; and the scalar CSC
+        matrix (``None`` for the block backend)."""
         backend = _host_solver()
         vals = np.concatenate([diag.reshape(-1), off.reshape(-1)]).astype(np.float64)
-        data = vals[self.src]
         with self._lock:
             last = self._last
-        if last is not None and last[2] == backend and np.array_equal(last[0], data):
-            return last[1], data
+        if last is not None and last[2] == backend and np.array_equal(last[0], vals):
+            return last[1], last[3]
+        A = None
         if backend == "block":
             from . import _block_kernels
 
             bc = self._pattern.block_cholesky()
-            if bc._schedule is None:
-                bc._schedule = _block_kernels.Schedule(bc)
+            with self._lock:
+                if bc._schedule is None:
+                    bc._schedule = _block_kernels.Schedule(bc)
             lu = _BlockFactor(
                 bc._schedule,
                 np.ascontiguousarray(diag, np.float64),
                 np.ascontiguousarray(off, np.float64),
             )
         else:
+            self._scalar()
+            data = vals[self.src]
             A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
             try:
                 if not np.all(np.isfinite(data)):
@@ -700,35 +719,34 @@ class _HostDirect:
             except (RuntimeError, ValueError):  # SuperLU: singular; CHOLMOD: not pos. definite
                 lu = None
         with self._lock:
-            self._last = (data, lu, backend)
-        return lu, data
+            self._last = (vals, lu, backend, A)
+        return lu, A
 
     def solve(self, diag, off, b):
         x, rn, ok = self.solve_many(diag, off, np.asarray(b)[None])
         return x[0], float(rn[0]), bool(ok[0])
 
-    def solve_many(self, diag, off, bs):
+    def solve_many(self, diag, off, bs, skip=None):
         """Solve ``H x_k = b_k`` for a stack ``bs`` (K, ...) of right-hand sides with one
-        factorisation of ``H``; returns ``(x (K, ...), residual norms (K,), ok (K,))``. A
-        right-hand side that is exactly zero gets ``x = 0`` (exact, ``ok``); if all are, ``H``
-        is not factorised."""
+        factorisation of ``H``; returns ``(x (K, ...), residual norms (K,), ok (K,))``, with the
+        normwise backward-error test; a failed solve gives ``x = 0`` and an infinite norm.
+        ``skip`` (K,) booleans: right-hand sides not to solve (``x = 0``, norm 0, ``ok``); if
+        all are skipped, ``H`` is not factorised."""
         bs = np.asarray(bs)
         K = bs.shape[0]
         xs, rns, oks = np.zeros(bs.shape), np.zeros(K), np.ones(K, bool)
-        live = [k for k in range(K) if np.any(bs[k] != 0)]
+        live = [k for k in range(K) if skip is None or not skip[k]]
         if not live:
             return xs, rns, oks
-        lu, data = self.factor(np.asarray(diag), np.asarray(off))
+        lu, A = self.factor(np.asarray(diag), np.asarray(off))
         if lu is None:
-            for k in live:
-                rns[k], oks[k] = np.inf, False
+            rns[live], oks[live] = np.inf, False
             return xs, rns, oks
         if isinstance(lu, _BlockFactor):
             for k in live:
                 x, rns[k], oks[k] = lu.solve_checked(np.asarray(bs[k], np.float64).reshape(-1, 3))
                 xs[k] = x.reshape(bs.shape[1:])
             return xs, rns, oks
-        A = self._sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
         anorm = float(abs(A).sum(axis=0).max()) if A.nnz else 0.0
         for k in live:
             bf = bs[k].reshape(-1).astype(np.float64)
@@ -738,8 +756,12 @@ class _HostDirect:
             rn = float(np.linalg.norm(A @ y - bf[self.q]))
             # normwise backward error |Ax - b| / (|A| |x| + |b|)
             denom = anorm * float(np.linalg.norm(x, 1)) + float(np.linalg.norm(bf, 1))
-            oks[k] = bool(np.all(np.isfinite(x)) and rn <= 1e-8 * max(denom, np.finfo(float).tiny))
-            xs[k], rns[k] = x.reshape(bs.shape[1:]), rn
+            ok = bool(np.all(np.isfinite(x)) and rn <= 1e-8 * max(denom, np.finfo(float).tiny))
+            oks[k] = ok
+            if ok:
+                xs[k], rns[k] = x.reshape(bs.shape[1:]), rn
+            else:
+                rns[k] = np.inf
         return xs, rns, oks
 
 
@@ -765,8 +787,8 @@ def solve_direct(
       ``MMD_AT_PLUS_A``, computed once per pattern). It can solve an indefinite ``H`` that the
       two Cholesky factorisations report as failed (``converged = False``).
     The layouts are precomputed gathers, so a call costs one numeric factorisation and two
-    triangular solves; a right-hand side that is exactly zero gets ``x = 0`` (exact,
-    ``converged``) without one. The host computes in float64 and returns ``b``'s dtype.
+    triangular solves. The host computes in float64 and returns ``b``'s dtype. The backend is
+    read at every call (a bad ``JAXSLAM_HOST_SOLVER`` raises when the solve is traced).
     Differentiable in ``H`` and ``b`` (forward and reverse) through
     ``jax.lax.custom_linear_solve``: the adjoint solve reuses the forward factorisation.
 
@@ -779,10 +801,10 @@ def solve_direct(
     is factorised in chunks whose factor storage stays near 4 MB, shared among the cores), else
     NumPy operations. Members share the symbolic analysis, not the values; each member gets its
     own ``converged`` (a non-positive pivot or a large backward error fails only that member).
-    Members with an exactly zero right-hand side are not factorised (``x = 0``): the solvers'
-    loops pass zeros for the members that have already stopped. A batch of one uses the
-    single-matrix host path, and so does a batch of right-hand sides against one unbatched ``H``
-    (factorised once, then one pair of triangular solves per right-hand side).
+    (The solvers' loops under ``vmap`` tell the host which members have stopped, through a
+    private entry point, and those are not factorised.) A batch of one uses the single-matrix
+    host path, and so does a batch of right-hand sides against one unbatched ``H`` (factorised
+    once, then one pair of triangular solves per right-hand side).
 
     Failure (singular or indefinite ``H``, non-finite values) gives ``converged = False`` and
     ``x = 0``; with ``throw=True`` it raises instead (``eqx.error_if``; not under ``vmap``).
@@ -796,8 +818,19 @@ def solve_direct(
 
     Example: ``jax.vmap(solve_direct)(H_batch, b_batch)``.
     """
+    return _solve_direct(H, b, None, throw=throw)
+
+
+def _solve_direct(H: BlockSparseMatrix, b, skip, *, throw: bool = False) -> SparseSolution:
+    """:func:`solve_direct`, with ``skip`` (a traced boolean scalar, or ``None``): ``True``
+    returns ``x = 0`` (``converged``, residual 0) without a factorisation. The LM loop passes
+    its members' stop flags, so that under ``vmap`` the host factorises only the members that
+    are still running (the others' results are discarded)."""
     b = _check_rhs(H, b)
+    _host_solver()  # a bad JAXSLAM_HOST_SOLVER: an error here, at trace time
     host = H.pattern.host_direct()
+    if skip is None:
+        skip = jnp.zeros((), jnp.bool_)
     dt = b.dtype
     shapes = (
         jax.ShapeDtypeStruct(b.shape, dt),
@@ -805,28 +838,25 @@ def solve_direct(
         jax.ShapeDtypeStruct((), jnp.bool_),
     )
 
-    def cb(diag, off, rhs):
-        diag, off, rhs = np.asarray(diag), np.asarray(off), np.asarray(rhs)
-        if diag.ndim == 3 and rhs.ndim == 2:  # not under vmap
-            x, rn, ok = host.solve(diag, off, rhs)
-            return np.asarray(x, dt), np.asarray(rn, dt), np.asarray(ok)
+    def cb(diag, off, rhs, skip):
+        diag, off, rhs, skip = (np.asarray(a) for a in (diag, off, rhs, skip))
+        if diag.ndim == 3 and rhs.ndim == 2 and skip.ndim == 0:  # not under vmap
+            x, rn, ok = host.solve_many(diag, off, rhs[None], skip[None])
+            return np.asarray(x[0], dt), np.asarray(rn[0], dt), np.asarray(ok[0])
         # under vmap (expand_dims): leading batch axes, size 1 where an operand is unbatched
-        lead = np.broadcast_shapes(diag.shape[:-3], off.shape[:-3], rhs.shape[:-2])
+        lead = np.broadcast_shapes(diag.shape[:-3], off.shape[:-3], rhs.shape[:-2], skip.shape)
         B = int(np.prod(lead))
         bd = lambda a, k: np.broadcast_to(a, lead + a.shape[a.ndim - k :]).reshape(
             (B,) + a.shape[a.ndim - k :]
         )
-        D, O, R = bd(diag, 3), bd(off, 3), bd(rhs, 2)
-        if B > 1 and int(np.prod(diag.shape[:-3])) == 1 and int(np.prod(off.shape[:-3])) == 1:
-            # one matrix, many right-hand sides (e.g. the block columns of marginals): one
-            # factorisation (the host solver keeps its last factor), one pair of triangular
-            # solves per right-hand side
-            x, rn, ok = host.solve_many(D[0], O[0], R)
-        elif B == 1:
-            x, rn, ok = host.solve(D[0], O[0], R[0])
-            x, rn, ok = np.asarray(x)[None], np.asarray([rn]), np.asarray([ok])
+        D, O, R, S = bd(diag, 3), bd(off, 3), bd(rhs, 2), bd(skip, 0)
+        if int(np.prod(diag.shape[:-3])) == 1 and int(np.prod(off.shape[:-3])) == 1:
+            # one matrix, one or many right-hand sides (e.g. the block columns of marginals):
+            # one factorisation (the host solver keeps its last factor), one pair of
+            # triangular solves per right-hand side
+            x, rn, ok = host.solve_many(D[0], O[0], R, S)
         else:
-            x, rn, ok = H.pattern.block_cholesky().solve_batch(D, O, R)
+            x, rn, ok = H.pattern.block_cholesky().solve_batch(D, O, R, S)
         return (
             np.asarray(x, dt).reshape(lead + rhs.shape[-2:]),
             np.asarray(rn, dt).reshape(lead),
@@ -836,7 +866,9 @@ def solve_direct(
     Hs = jax.lax.stop_gradient(H)
 
     def _solve(_, rhs):
-        x, rn, ok = jax.pure_callback(cb, shapes, Hs.diag, Hs.off, rhs, vmap_method="expand_dims")
+        x, rn, ok = jax.pure_callback(
+            cb, shapes, Hs.diag, Hs.off, rhs, skip, vmap_method="expand_dims"
+        )
         return x, (rn, ok)
 
     x, (rn, ok) = jax.lax.custom_linear_solve(
@@ -1101,7 +1133,7 @@ class _BlockCholesky:
                 y[:, u] += np.add.reduceat(v[:, o], st, axis=1)
         return y
 
-    def solve_batch(self, diag, off, b):
+    def solve_batch(self, diag, off, b, skip=None):
         """Factor and solve ``B`` systems; ``(x, ‖Hx - b‖₂, ok)`` per member, with the normwise
         backward error test of :class:`_HostDirect` (``x = 0`` where it fails).
 
@@ -1110,15 +1142,16 @@ class _BlockCholesky:
         solves about 3 ms, against 64 ms and 17 ms in NumPy, 2026-12-20); else, or with
         ``JAXSLAM_BLOCK_CHOLESKY=numpy``, as the NumPy code below (:meth:`solve_batch_numpy`).
 
-        A member whose right-hand side is exactly zero is not factorised: ``x = 0`` solves it
-        exactly (residual 0, ``ok``), whatever its ``H``. The LM loop under ``vmap`` passes zero
-        right-hand sides for the members that have already stopped, so their factorisations
-        are skipped."""
+        ``skip`` ``(B,)`` booleans (or ``None``): members not to solve, not factorised (``x = 0``,
+        norm 0, ``ok``); the solvers' loops under ``vmap`` skip the members that have stopped."""
         from . import _block_kernels
 
         b = np.asarray(b)
         B = b.shape[0]
-        live = np.flatnonzero(np.any(b.reshape(B, -1) != 0, axis=1))
+        if skip is None:
+            live = np.arange(B)
+        else:
+            live = np.flatnonzero(~np.asarray(skip, bool).reshape(B))
         x, rn, ok = np.zeros(b.shape), np.zeros(B), np.ones(B, bool)
         if live.size == 0:
             return x, rn, ok
