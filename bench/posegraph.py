@@ -16,13 +16,15 @@ Host factorisation, selected with ``JAXSLAM_HOST_SOLVER`` in this one process: S
 keys) and the numba block Cholesky (``jaxslam_block`` keys), which is what ``graph.solve_sparse``
 uses by default when numba is importable.
 
-Latest (2026-12-20 15:43, 2 cores, no other jobs, 5 interleaved rounds; ratio = jaxslam time /
-gtsam time): M3500 LM gtsam 146 ms vs SuperLU 106 ms (0.72) / CHOLMOD 118 ms (0.80), GN 138 vs
-145 (1.05) / 132 (0.95); city10000 LM 661 vs 745 (1.13) / 705 (1.07), GN 698 vs 1261 (1.81) / 727
-(1.04); compile 2.6-3.1 s. At 13:08 the same day (gtsam 208 / 971 ms for the two LM solves):
-M3500 LM 0.72 / 0.73, city10000 LM 1.63 / 0.96. Every final F equals gtsam's (68.95744,
-255.9937) and the iteration counts match. The SuperLU and CHOLMOD rows differ only in the host
-factorisation.
+Latest (2026-12-20 23:04, the JSON; 2 cores, no other jobs, 5 interleaved rounds; ratio =
+jaxslam time / gtsam time): M3500 LM gtsam 212 ms vs block Cholesky 48 ms (0.23) / CHOLMOD 165 ms
+(0.78) / SuperLU 167 ms (0.78), GN 155 vs 39 (0.25); city10000 LM 1044 vs 354 (0.34) / 964 (0.92)
+/ 1241 (1.19), GN 669 vs 281 (0.42); compile (the default backend's first call) 2.7-5.4 s, the
+city10000 figure including 2.9 s of the block Cholesky's symbolic analysis. Two runs before it
+(22:50, 22:26): M3500 LM 0.20 / 0.22, city10000 LM 0.24 / 0.44 with the block Cholesky. Every
+final F equals gtsam's (68.95744, 255.9937) and the iteration counts match; the rows differ only
+in the host factorisation. Before the block backend (15:43 the same day, CHOLMOD the default):
+M3500 LM 0.80, city10000 LM 1.07.
 
 Run: ``python -m bench.posegraph [--graphs input_M3500_g2o.g2o,city10000.g2o]``. Needs
 JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph.json``.
@@ -72,6 +74,10 @@ def main(argv=None):
         backends.append("cholespy")
     if _block_kernels.available():
         backends.append("block")
+    # the default first: its first call is the one timed as the compile (and pays the pattern's
+    # symbolic analysis)
+    default = os.environ.get("JAXSLAM_HOST_SOLVER") or _sparse._host_solver()
+    backends.sort(key=lambda b: b != default)
     previous = os.environ.get("JAXSLAM_HOST_SOLVER")
     out = {}
     for name in args.graphs.split(","):

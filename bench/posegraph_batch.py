@@ -20,21 +20,25 @@ Accuracy: each copy's final F vs gtsam's on the same copy.
 Run: ``python -m bench.posegraph_batch [--graphs FR079_P_toro.g2o,CSAIL_P_toro.g2o] [--batch 64]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph_batch.json``.
 
-Latest (2026-12-20 16:53, 2-core CPU, no other jobs, a slow phase of the machine; 5 interleaved
-rounds), 64 copies, float64: FR079 gtsam 2.26 s sequential vs jaxslam 0.25 s with the numba block
-Cholesky (9.1x; host 50 ms) and 0.85 s with the NumPy one (2.7x; host 0.64 s); CSAIL 3.36 s vs
-0.39 s (8.7x; host 85 ms) and 1.25 s (2.7x; host 0.98 s); compile 5.6 / 5.0 s (numba's kernels:
-5-7 s more on their first use after installation, 0.4 s once in numba's disk cache); 64/64
-converged, per-copy F equal to gtsam's to 2.5e-8 (FR079) and 2.7e-7 (CSAIL) relative (both stop
-at their own 1e-5 decrease tests). Three runs in the hour before gave 8.8x / 8.8x, 10.9x / 10.7x
-and 9.1x / 9.6x (gtsam's time moved 2.0-4.2 s between them): the goal (>= 10x) is met in one run
-of four. At 15:50, a fast phase, with the numba kernels' batch loop outermost (2.4x slower
-factorisation): 6.6x / 7.3x. Where the time goes (FR079, 4 LM steps): the host ~13 ms per step
-for the 64 systems (layout 5 ms, factorisation 4, triangular solves 3, backward-error check 2),
-the rest in XLA (the edge Jacobians and the assembly of the normal equations). Earlier the same
-day, with the NumPy host only and the normal equations assembled by ``segment_sum`` (XLA:CPU
-scatters; now gathers, ``_static_segment_sum``): 2.7x / 2.6x by a median, non-interleaved
-protocol. A JAX block Cholesky (the same level schedule, gathers and scatter-adds unrolled per
+Latest (2026-12-20 22:56, the JSON; 2-core CPU, no other jobs; 5 interleaved rounds), 64 copies,
+float64: FR079 gtsam 3.23 s sequential vs jaxslam 0.275 s with the numba block Cholesky (11.8x;
+host 49 ms) and 0.77 s with the NumPy one (4.2x); CSAIL 3.91 s vs 0.332 s (11.8x; host 57 ms) and
+1.07 s (3.7x); compile 6.9 / 5.3 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8
+(FR079) and 2.7e-7 (CSAIL) relative. Two runs before it: 22:27 9.7x / 14.3x (gtsam 3.08 / 5.06
+s), 22:48 9.6x / 7.6x (gtsam 2.43 / 2.39 s): gtsam's time moved 2x between runs, jaxslam's
+(0.255-0.353 s) about 15%, so the goal (>= 10x) is met in 3 of 6. Since 16:53: the host skips the
+members that have stopped (CSAIL's copies take 4-7 steps: the loop runs 7 for the batch), and
+factorises the rest in chunks of about 4 MB of factor storage (L3-resident; FR079, 64 systems on
+2 threads: 6-9 ms against 11-12 ms). Where the time goes (FR079, 4 LM steps, 0.215 s in a
+profile): the host about 10 ms per step for the 64 systems, the rest in XLA: the edge Jacobians
+(one fusion, 6 ms per step), the normal equations' batched 3x3 products and gathers. Tried and
+not kept: other forms of the Jacobians (reverse mode, jax.linearize, an optimisation barrier on
+the primal values, a chain through between(x_i, x_j), six jvps): none faster; elementwise
+products instead of the 3x3 dots: 2x slower; compacting the batch as members stop (a custom_vmap
+rule running the loop on B, then B/2, then B/4 members): 0-16% faster but the compile doubled
+(11-15 s). Earlier, the same day at 16:53: 9.1x / 8.7x (host 50 / 85 ms); with the normal
+equations assembled by ``segment_sum`` (XLA:CPU scatters; now gathers, ``_static_segment_sum``):
+2.7x / 2.6x. A JAX block Cholesky (the same level schedule, gathers and scatter-adds unrolled per
 level) was tried and was slower (0.31 s to factorise, after 15-35 s of compilation).
 """
 

@@ -14,12 +14,11 @@ Cholesky where the ``fast`` extra is installed, else CHOLMOD or SuperLU).
 Run: ``python -m bench.posegraph_scaling [--sizes 100,300,1000,3000,10000]``. Needs JAXSLAM_DATA
 (or --data). Writes ``bench/results/posegraph_scaling.json``.
 
-Latest (2-core CPU under a load average of ~20 from other jobs: per-iteration times are noisy,
-medians of 2; ms per iteration, gtsam vs jaxslam, ratio jaxslam/gtsam):
-n=100: 0.34 vs 41 (121; the jaxslam floor is a host callback + while-loop step, gtsam's time
-here is noise-level small); n=300: 17.9 vs 12.7 (0.71); n=1000: 33 vs 82 (2.5); n=3000: 394
-vs 231 (0.59); n=10000: 1682 vs 1481 (0.88). Same final F at every size; compile ~35 s per
-size under that load. Rerun on a quiet machine before quoting these.
+Latest (2026-12-20 22:52, 2 cores, no other jobs, the numba block Cholesky; ms per iteration,
+gtsam vs jaxslam, ratio jaxslam/gtsam): n=100: 0.65 vs 1.73 (2.66; jaxslam's floor is a host
+callback and a while-loop step); n=300: 1.76 vs 1.76 (1.00); n=1000: 8.77 vs 2.81 (0.32);
+n=3000: 41.3 vs 6.85 (0.17); n=10000: 183 vs 65.9 (0.36). Same final F at every size; compile
+2.6-5.8 s (the block Cholesky's symbolic analysis included: 2.9 s at 10,000 poses).
 """
 
 from __future__ import annotations

@@ -3,18 +3,21 @@
 For each graph, at the file's poses with a gauge prior on pose 0 and LM damping λ = 1e-4
 (``diag`` mode): linearise (jacfwd of the Logmap between residual, jit), assemble ``H = JᵀJ`` and
 ``g`` with ``graph._sparse.normal_equations`` (jit), then solve ``H δ = -g`` by
-``solve_pcg`` (block-Jacobi, rtol 1e-10, in JAX), by ``solve_direct`` (SciPy SuperLU on the host,
-ordering reused) and, where ``3 num_poses <= --dense-max``, by dense ``jnp.linalg.solve``. The
-host baseline ``scipy.sparse.linalg.splu`` with its default ordering recomputed per call is timed
-too. Compile (first call) and steady state are separate; float64.
+``solve_pcg`` (block-Jacobi, rtol 1e-10, in JAX), by ``solve_direct`` (the default host
+factorisation, ordering reused: the numba block Cholesky with the ``fast`` extra) and, where
+``3 num_poses <= --dense-max``, by dense ``jnp.linalg.solve``. The host baseline
+``scipy.sparse.linalg.splu`` with its default ordering recomputed per call is timed too.
+Compile (first call) and steady state are separate; float64.
 
 Run: ``python -m bench.sparse_solve [--graphs FR079_P_toro.g2o,input_M3500_g2o.g2o,city10000.g2o]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/sparse_solve.json``.
 
-Latest (2-core CPU shared with other jobs, float64, steady state): M3500 assemble 0.7 ms, direct
-137 ms, PCG 813 ms (1243 it), whole linearise+assemble+direct step 129 ms; city10000 assemble
-4.7 ms, direct 376 ms (SciPy splu with its default per-call ordering 1126 ms), PCG 2.1 s
-(1082 it), step 394 ms; FR079 direct 8 ms, dense 2.2 s. Compile ≤ 2.8 s for every function.
+Latest (2026-12-20 22:54, 2 cores, no other jobs, float64, steady state, the numba block
+Cholesky): FR079 direct 1 ms, dense 556 ms; M3500 assemble 2.2 ms, direct 7 ms (SciPy splu with
+its default per-call ordering 45 ms), PCG 481 ms (1237 it), whole linearise+assemble+direct step
+10 ms; city10000 assemble 6.1 ms, direct 49 ms (SciPy 415 ms), PCG 1.6 s (1081 it), step 62 ms.
+The symbolic analysis, once per pattern: 0.02 / 0.24 / 2.9 s. Earlier, with SuperLU as the
+host solve: city10000 direct 376 ms, step 394 ms.
 """
 
 from __future__ import annotations
@@ -93,8 +96,14 @@ def main(argv=None):
         pcg = jax.jit(lambda H, b: sparse.solve_pcg(H, b, rtol=1e-10, max_steps=args.max_steps))
         t_pcg = time_jax(pcg, H, b, repeats=3)
         s_pcg = pcg(H, b)
-        t0 = time.perf_counter()
-        pattern.host_direct()  # ordering + CSC layout, once per pattern
+        from jaxslam.graph import _sparse
+
+        host_solver = _sparse._host_solver()
+        t0 = time.perf_counter()  # the symbolic analysis, once per pattern
+        if host_solver == "block":
+            pattern.block_cholesky()  # block ordering, fill, elimination-tree levels
+        else:
+            pattern.host_direct()._scalar()  # scalar ordering + CSC layout
         t_analyse = time.perf_counter() - t0
         direct_jit = jax.jit(sparse.solve_direct)
         host = pattern.host_direct()
@@ -136,6 +145,7 @@ def main(argv=None):
             "lu_fill_nnz": pattern.host_direct().fill,
             "pattern_build_s": t_pattern,
             "direct_analyse_s": t_analyse,
+            "direct_host_solver": host_solver,
             "linearise": t_lin,
             "assemble": t_asm,
             "pcg": {
