@@ -974,35 +974,53 @@ class _BlockCholesky:
         for k in range(N):  # children come before parents in elimination order
             if parent[k] >= 0:
                 height[parent[k]] = max(height[parent[k]], height[k] + 1)
-        slot: dict[tuple[int, int], int] = {}
-        raw = []
+        # slots: 0..N-1 the diagonal blocks, then the blocks (i, k) of L, column by column in
+        # level order; key(i, k) = i N + k. Targets of the Schur updates are resolved once
+        # every slot exists (a target's column is an ancestor, in a later level).
+        struct_np = [np.asarray(st, np.int64) for st in struct]
+        tri: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64)
+        keys_all, raw = [], []
         nslot = N
         for h in range(int(height.max()) + 1 if N else 0):
             cols = np.flatnonzero(height == h)
-            off_slots, off_col, off_row, upd_a, upd_b, upd_t = [], [], [], [], [], []
+            osl, ocl, orw, ua, ub, tk = [], [], [], [], [], []
+            base = 0
             for c_local, k in enumerate(cols.tolist()):
-                base = len(off_slots)
-                s = struct[k]
-                for i in s:
-                    slot[(i, k)] = nslot
-                    off_slots.append(nslot)
-                    off_col.append(c_local)
-                    off_row.append(i)
-                    nslot += 1
-                for a in range(len(s)):
-                    for b in range(a):
-                        upd_a.append(base + a)
-                        upd_b.append(base + b)
-                        upd_t.append((s[a], s[b]))
-            raw.append((cols, off_slots, off_col, off_row, upd_a, upd_b, upd_t))
+                st = struct_np[k]
+                m = st.size
+                if m == 0:
+                    continue
+                osl.append(np.arange(nslot, nslot + m))
+                ocl.append(np.full(m, c_local, np.int64))
+                orw.append(st)
+                keys_all.append(st * N + k)
+                if m > 1:  # W[s_a, s_b] -= L_ak L_bkᵀ for a > b (row-major, as the loops had)
+                    if m not in tri:
+                        tri[m] = np.tril_indices(m, -1)
+                    ia, ib = tri[m]
+                    ua.append(base + ia)
+                    ub.append(base + ib)
+                    tk.append(st[ia] * N + st[ib])
+                base += m
+                nslot += m
+            raw.append((cols, cat(osl), cat(ocl), cat(orw), cat(ua), cat(ub), cat(tk)))
+        keys = cat(keys_all)
+        key_order = np.argsort(keys, kind="stable")
+        sorted_keys = keys[key_order]
+
+        def slot_of(key):
+            pos = np.searchsorted(sorted_keys, key)
+            return N + key_order[pos]
+
         self.levels: list[_Level] = []
-        for cols, off_slots, off_col, off_row, upd_a, upd_b, upd_t in raw:
+        for cols, off_slots, off_col, off_row, upd_a, upd_b, upd_key in raw:
             off_col = np.asarray(off_col, np.int64)
             off_row = np.asarray(off_row, np.int64)
             col_has, col_start = _starts(off_col)
             rp = np.argsort(off_row, kind="stable")
             row_uniq, row_start = _starts(off_row[rp])
-            t = np.asarray([slot[(i, j)] for i, j in upd_t], np.int64)
+            t = slot_of(upd_key).astype(np.int64)
             ua, ub = np.asarray(upd_a, np.int64), np.asarray(upd_b, np.int64)
             # round of each update = its rank among the updates of the same target
             up = np.argsort(t, kind="stable")
@@ -1033,7 +1051,7 @@ class _BlockCholesky:
         self.order = _ri(order)
         self.inv = _ri(inv)
         self.num_slots = nslot
-        self.pair_slot = _ri([slot[(a, k)] for a, k in zip(lo_row.tolist(), lo_col.tolist())])
+        self.pair_slot = _ri(slot_of(lo_row * N + lo_col))
         self.pair_flip = _ro(np.asarray(pr < pc, dtype=bool))  # the lower block is off[p]ᵀ
         self.num_levels = len(self.levels)
         self.pattern = pattern
