@@ -16,15 +16,15 @@ Host factorisation, selected with ``JAXSLAM_HOST_SOLVER`` in this one process: S
 keys) and the numba block Cholesky (``jaxslam_block`` keys), which is what ``graph.solve_sparse``
 uses by default when numba is importable.
 
-Latest (2026-12-20 23:04, the JSON; 2 cores, no other jobs, 5 interleaved rounds; ratio =
-jaxslam time / gtsam time): M3500 LM gtsam 212 ms vs block Cholesky 48 ms (0.23) / CHOLMOD 165 ms
-(0.78) / SuperLU 167 ms (0.78), GN 155 vs 39 (0.25); city10000 LM 1044 vs 354 (0.34) / 964 (0.92)
-/ 1241 (1.19), GN 669 vs 281 (0.42); compile (the default backend's first call) 2.7-5.4 s, the
-city10000 figure including 2.9 s of the block Cholesky's symbolic analysis. Two runs before it
-(22:50, 22:26): M3500 LM 0.20 / 0.22, city10000 LM 0.24 / 0.44 with the block Cholesky. Every
-final F equals gtsam's (68.95744, 255.9937) and the iteration counts match; the rows differ only
-in the host factorisation. Before the block backend (15:43 the same day, CHOLMOD the default):
-M3500 LM 0.80, city10000 LM 1.07.
+Latest (2026-12-20 23:17, the JSON; 2 cores, no other jobs, 5 interleaved rounds; ratio =
+jaxslam time / gtsam time): M3500 LM gtsam 264 ms vs block Cholesky 52 ms (0.20) / CHOLMOD 158 ms
+(0.60) / SuperLU 257 ms (0.97), GN 218 vs 52 (0.24); city10000 LM 1109 vs 364 (0.33) / 977 (0.88)
+/ 1545 (1.39), GN 1040 vs 347 (0.33); compile (the default backend's first call, the pattern's
+symbolic analysis included) 3.0-5.3 s. Three runs before it (23:04, 22:50, 22:26): M3500 LM
+0.23 / 0.20 / 0.22, city10000 LM 0.34 / 0.24 / 0.44 with the block Cholesky. Every final F
+equals gtsam's (68.95744, 255.9937) and the iteration counts match; the rows differ only in the
+host factorisation. Before the block backend (15:43 the same day, CHOLMOD the default): M3500 LM
+0.80, city10000 LM 1.07.
 
 Run: ``python -m bench.posegraph [--graphs input_M3500_g2o.g2o,city10000.g2o]``. Needs
 JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph.json``.

@@ -18,7 +18,8 @@ Latest (2026-12-20 22:52, 2 cores, no other jobs, the numba block Cholesky; ms p
 gtsam vs jaxslam, ratio jaxslam/gtsam): n=100: 0.65 vs 1.73 (2.66; jaxslam's floor is a host
 callback and a while-loop step); n=300: 1.76 vs 1.76 (1.00); n=1000: 8.77 vs 2.81 (0.32);
 n=3000: 41.3 vs 6.85 (0.17); n=10000: 183 vs 65.9 (0.36). Same final F at every size; compile
-2.6-5.8 s (the block Cholesky's symbolic analysis included: 2.9 s at 10,000 poses).
+2.6-5.8 s (the block Cholesky's symbolic analysis included: 2.9 s at 10,000 poses in this run,
+0.9 s since it is vectorised).
 """
 
 from __future__ import annotations

@@ -12,12 +12,12 @@ Compile (first call) and steady state are separate; float64.
 Run: ``python -m bench.sparse_solve [--graphs FR079_P_toro.g2o,input_M3500_g2o.g2o,city10000.g2o]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/sparse_solve.json``.
 
-Latest (2026-12-20 22:54, 2 cores, no other jobs, float64, steady state, the numba block
-Cholesky): FR079 direct 1 ms, dense 556 ms; M3500 assemble 2.2 ms, direct 7 ms (SciPy splu with
-its default per-call ordering 45 ms), PCG 481 ms (1237 it), whole linearise+assemble+direct step
-10 ms; city10000 assemble 6.1 ms, direct 49 ms (SciPy 415 ms), PCG 1.6 s (1081 it), step 62 ms.
-The symbolic analysis, once per pattern: 0.02 / 0.24 / 2.9 s. Earlier, with SuperLU as the
-host solve: city10000 direct 376 ms, step 394 ms.
+Latest (2026-12-20 23:19, 2 cores, no other jobs, float64, steady state, the numba block
+Cholesky): FR079 direct 1 ms, dense 467 ms; M3500 assemble 2.2 ms, direct 6 ms (SciPy splu with
+its default per-call ordering 47 ms), PCG 435 ms (1237 it), whole linearise+assemble+direct step
+12 ms; city10000 assemble 5.9 ms, direct 57 ms (SciPy 386 ms), PCG 1.7 s (1081 it), step 72 ms.
+The symbolic analysis, once per pattern (block ordering, fill, levels): 0.03 / 0.23 / 0.93 s.
+Earlier, with SuperLU as the host solve: city10000 direct 376 ms, step 394 ms.
 """
 
 from __future__ import annotations
