@@ -46,6 +46,29 @@ def sub_abt(W, t, sa, sb):
 
 
 @jit
+def pivot(t00, t10, t11, t20, t21, t22):
+    """``L⁻¹`` of the Cholesky factor of one SPD 3x3 block (its lower triangle ``t``): ``(ok,
+    m00, m10, m11, m20, m21, m22)``; ``ok`` is whether every pivot was positive and finite (a
+    failed block gets finite garbage)."""
+    g0 = t00 > 0.0 and np.isfinite(t00)
+    l00 = np.sqrt(t00 if g0 else 1.0)
+    l10 = t10 / l00
+    l20 = t20 / l00
+    d1 = t11 - l10 * l10
+    g1 = d1 > 0.0 and np.isfinite(d1)
+    l11 = np.sqrt(d1 if g1 else 1.0)
+    l21 = (t21 - l20 * l10) / l11
+    d2 = t22 - l20 * l20 - l21 * l21
+    g2 = d2 > 0.0 and np.isfinite(d2)
+    l22 = np.sqrt(d2 if g2 else 1.0)
+    m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
+    m10 = -l10 * m00 / l11
+    m21 = -l21 * m11 / l22
+    m20 = -(l20 * m00 + l21 * m10) / l22
+    return (g0 and g1 and g2), m00, m10, m11, m20, m21, m22
+
+
+@jit
 def factor(W, cols, lptr, offs, orow, ocol, optr, ua, ub, ut, uptr):
     """In place: ``W`` becomes the factor storage; returns ``ok (B,)`` (every pivot
     positive and finite)."""
@@ -55,24 +78,12 @@ def factor(W, cols, lptr, offs, orow, ocol, optr, ua, ub, ut, uptr):
         for q in range(lptr[lv], lptr[lv + 1]):  # 3x3 pivots: L_kk⁻¹
             k = cols[q]
             for b in range(B):
-                t0 = W[k, 0, 0, b]
-                g0 = t0 > 0.0 and np.isfinite(t0)
-                l00 = np.sqrt(t0 if g0 else 1.0)
-                l10 = W[k, 1, 0, b] / l00
-                l20 = W[k, 2, 0, b] / l00
-                t1 = W[k, 1, 1, b] - l10 * l10
-                g1 = t1 > 0.0 and np.isfinite(t1)
-                l11 = np.sqrt(t1 if g1 else 1.0)
-                l21 = (W[k, 2, 1, b] - l20 * l10) / l11
-                t2 = W[k, 2, 2, b] - l20 * l20 - l21 * l21
-                g2 = t2 > 0.0 and np.isfinite(t2)
-                l22 = np.sqrt(t2 if g2 else 1.0)
-                if not (g0 and g1 and g2):
+                good, m00, m10, m11, m20, m21, m22 = pivot(
+                    W[k, 0, 0, b], W[k, 1, 0, b], W[k, 1, 1, b],
+                    W[k, 2, 0, b], W[k, 2, 1, b], W[k, 2, 2, b],
+                )  # fmt: skip
+                if not good:
                     ok[b] = False
-                m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
-                m10 = -l10 * m00 / l11
-                m21 = -l21 * m11 / l22
-                m20 = -(l20 * m00 + l21 * m10) / l22
                 W[k, 0, 0, b], W[k, 0, 1, b], W[k, 0, 2, b] = m00, 0.0, 0.0
                 W[k, 1, 0, b], W[k, 1, 1, b], W[k, 1, 2, b] = m10, m11, 0.0
                 W[k, 2, 0, b], W[k, 2, 1, b], W[k, 2, 2, b] = m20, m21, m22
@@ -234,24 +245,11 @@ def factor1(W, cols, lptr, offs, orow, ocol, optr, ua, ub, ut, uptr):
     for lv in range(lptr.shape[0] - 1):
         for q in range(lptr[lv], lptr[lv + 1]):  # 3x3 pivots: L_kk⁻¹
             k = cols[q]
-            t0 = W[k, 0]
-            g0 = t0 > 0.0 and np.isfinite(t0)
-            l00 = np.sqrt(t0 if g0 else 1.0)
-            l10 = W[k, 3] / l00
-            l20 = W[k, 6] / l00
-            t1 = W[k, 4] - l10 * l10
-            g1 = t1 > 0.0 and np.isfinite(t1)
-            l11 = np.sqrt(t1 if g1 else 1.0)
-            l21 = (W[k, 7] - l20 * l10) / l11
-            t2 = W[k, 8] - l20 * l20 - l21 * l21
-            g2 = t2 > 0.0 and np.isfinite(t2)
-            l22 = np.sqrt(t2 if g2 else 1.0)
-            if not (g0 and g1 and g2):
+            good, m00, m10, m11, m20, m21, m22 = pivot(
+                W[k, 0], W[k, 3], W[k, 4], W[k, 6], W[k, 7], W[k, 8]
+            )
+            if not good:
                 ok = False
-            m00, m11, m22 = 1.0 / l00, 1.0 / l11, 1.0 / l22
-            m10 = -l10 * m00 / l11
-            m21 = -l21 * m11 / l22
-            m20 = -(l20 * m00 + l21 * m10) / l22
             W[k, 0], W[k, 1], W[k, 2] = m00, 0.0, 0.0
             W[k, 3], W[k, 4], W[k, 5] = m10, m11, 0.0
             W[k, 6], W[k, 7], W[k, 8] = m20, m21, m22
