@@ -26,7 +26,8 @@ host 49 ms) and 0.77 s with the NumPy one (4.2x); CSAIL 3.91 s vs 0.332 s (11.8x
 1.07 s (3.7x); compile 6.9 / 5.3 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8
 (FR079) and 2.7e-7 (CSAIL) relative. Two runs before it: 22:27 9.7x / 14.3x (gtsam 3.08 / 5.06
 s), 22:48 9.6x / 7.6x (gtsam 2.43 / 2.39 s): gtsam's time moved 2x between runs, jaxslam's
-(0.255-0.353 s) about 15%, so the goal (>= 10x) is met in 3 of 6. Since 16:53: the host skips the
+by ±11% (FR079, 0.255-0.317 s) and ±6% (CSAIL, 0.314-0.353 s), so the goal (>= 10x) is met in 3
+of 6. Since 16:53: the host skips the
 members that have stopped (CSAIL's copies take 4-7 steps: the loop runs 7 for the batch), and
 factorises the rest in chunks of about 4 MB of factor storage (L3-resident; FR079, 64 systems on
 2 threads: 6-9 ms against 11-12 ms). Where the time goes (FR079, 4 LM steps, 0.215 s in a

@@ -25,12 +25,13 @@ Cholesky). From odometry both stall in a poor local minimum: gtsam F 105330.13 (
 11.5 s), jaxslam F 105126.37 (73 accepted of 149 steps, 2.67 s; same λ schedule, the
 ill-conditioned path drifts apart by rounding). From the EKF-SLAM estimate (F 1.259e7): gtsam F
 2339.2196204132 in 7 iterations (0.72 s), jaxslam F 2339.2196204123 in 7 iterations (0.114 s;
-compile at most 12.8 s); tight polish: both 2339.2195422483 in 4 iterations (0.45 s against
-0.071 s). Linear system at the EKF start (SuperLU, the comparison's fixed tool): full (21209
-unknowns, 232 k non-zeros) LU fill 430 k, factor 0.09 s; Schur complement (20907 unknowns, 2.05 M
-non-zeros) fill 2.83 M, factor 0.39 s plus 0.12 s to form — the full system is ~5x cheaper, so
-the solver keeps the landmarks in the system. (Before the block backend, under load: gtsam 1.33 s
-against jaxslam 1.22 s from the EKF start.)
+compile at most 12.8 s); tight polish: 2339.2195422484 (gtsam) and 2339.2195422483 (jaxslam),
+4 iterations each (0.45 s against 0.071 s). Linear system at the EKF start (SuperLU, the
+comparison's fixed tool): full (21209 unknowns, 232 k non-zeros) LU fill 430 k, factor 0.09 s;
+Schur complement (20907 unknowns, 2.05 M non-zeros) fill 2.83 M, factor 0.39 s plus 0.12 s to
+form: the full system is 4.3x cheaper to factorise (5.6x with the forming), so the solver keeps
+the landmarks in the system. (Before the block backend, under load: gtsam 1.33 s against
+jaxslam 1.22 s from the EKF start.)
 """
 
 from __future__ import annotations

@@ -695,11 +695,8 @@ class _HostDirect:
             with self._lock:
                 if bc._schedule is None:
                     bc._schedule = _block_kernels.Schedule(bc)
-            lu = _BlockFactor(
-                bc._schedule,
-                np.ascontiguousarray(diag, np.float64),
-                np.ascontiguousarray(off, np.float64),
-            )
+            # copies: the factor is kept (for the adjoint solve) beyond the callback's buffers
+            lu = _BlockFactor(bc._schedule, np.array(diag, np.float64), np.array(off, np.float64))
         else:
             self._scalar()
             data = vals[self.src]
@@ -1010,7 +1007,9 @@ class _BlockCholesky:
         sorted_keys = keys[key_order]
 
         def slot_of(key):
-            pos = np.searchsorted(sorted_keys, key)
+            pos = np.minimum(np.searchsorted(sorted_keys, key), max(sorted_keys.size - 1, 0))
+            if key.size and not np.array_equal(sorted_keys[pos], key):  # a block not in L: a bug
+                raise AssertionError("block Cholesky: an update targets a block outside L")
             return N + key_order[pos]
 
         self.levels: list[_Level] = []
