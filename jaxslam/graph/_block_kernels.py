@@ -156,6 +156,17 @@ class Schedule:
             self.offs, self.orow, self.ocol, self.optr,
         )  # fmt: skip
 
+    def solve_checked(self, W, ok, diag, off, b):
+        """``(x, ‖Hx − b‖₂, ok)`` for one right-hand side ``b (N, 3)`` from :meth:`factor_one`'s
+        ``(W, ok)``, with the normwise backward-error test of the batch path (``x = 0`` and an
+        infinite norm where it fails)."""
+        x = self.solve_one(W, b) if ok else np.zeros(np.shape(b))
+        ok = ok and bool(np.all(np.isfinite(x)))
+        x = x if ok else np.zeros_like(x)
+        rn, denom = self.residual_one(diag, off, x, b)
+        ok = ok and rn <= 1e-8 * max(denom, np.finfo(float).tiny)
+        return (x if ok else np.zeros_like(x)), (rn if ok else np.inf), ok
+
     def residual_one(self, diag, off, x, b):
         """``(‖H x − b‖₂, ‖H‖₁ ‖x‖₁ + ‖b‖₁)`` of one system (the backward-error test's terms)."""
         rn, denom = _kernels()["residual"](
@@ -170,16 +181,8 @@ class Schedule:
     def _solve_part(self, diag, off, b):
         if diag.shape[0] == 1:  # one member: the single-system kernels
             W, ok = self.factor_one(diag[0], off[0])
-            x = self.solve_one(W, b[0]) if ok else np.zeros_like(b[0])
-            ok = ok and bool(np.all(np.isfinite(x)))
-            x = x if ok else np.zeros_like(x)
-            rn, denom = self.residual_one(diag[0], off[0], x, b[0])
-            ok = ok and rn <= 1e-8 * max(denom, np.finfo(float).tiny)
-            return (
-                (x if ok else np.zeros_like(x))[None],
-                np.array([rn if ok else np.inf]),
-                (np.array([ok])),
-            )
+            x, rn, ok = self.solve_checked(W, ok, diag[0], off[0], b[0])
+            return x[None], np.array([rn]), np.array([ok])
         k = _kernels()
         W = k["scatter"](diag, off, self.order, self.pair_slot, self.pair_flip, self.num_slots)
         ok = k["factor"](

@@ -584,14 +584,9 @@ class _BlockFactor:
         self.W, self.ok = schedule.factor_one(diag, off)
 
     def solve_checked(self, b):
-        """``(x, ‖Hx − b‖₂, ok)`` for one right-hand side ``b (N, 3)``, with the normwise
-        backward-error test (``x = 0`` where it fails)."""
-        x = self._s.solve_one(self.W, b) if self.ok else np.zeros(b.shape)
-        ok = self.ok and bool(np.all(np.isfinite(x)))
-        x = x if ok else np.zeros_like(x)
-        rn, denom = self._s.residual_one(self._diag, self._off, x, b)
-        ok = ok and rn <= 1e-8 * max(denom, np.finfo(float).tiny)
-        return (x if ok else np.zeros_like(x)), (rn if ok else np.inf), ok
+        """``(x, ‖Hx − b‖₂, ok)`` for one right-hand side ``b (N, 3)``
+        (:meth:`._block_kernels.Schedule.solve_checked`)."""
+        return self._s.solve_checked(self.W, self.ok, self._diag, self._off, b)
 
 
 class _CholmodFactor:
