@@ -217,6 +217,13 @@ def test_match_scan_gmapping_stop(laser_run, true_map):
         match(starts[0], 5, -1)
     with pytest.raises(ValueError, match="match_refinements must be None or an int >= 0"):
         _params(run, match_refinements=2.0)
+    for bad in (True, -1, 2.0):  # a bool is not an iteration count (nor for the refinements)
+        with pytest.raises(ValueError, match="num_iterations must be an int >= 0"):
+            match(starts[0], bad, None)
+        with pytest.raises(ValueError, match="num_iterations must be an int >= 0"):
+            _params(run, num_iterations=bad)
+    with pytest.raises(ValueError, match="refinements must be None or an int >= 0"):
+        match(starts[0], 5, True)
 
 
 def test_local_distance_map_matches_scipy_edt_inside_window(laser_run, true_map):

@@ -144,7 +144,9 @@ def test_skipped_members_are_not_factorised(monkeypatch):
     seen = []
     real = sym.solve_batch_numpy
     monkeypatch.setattr(
-        sym, "solve_batch_numpy", lambda d, o, r: seen.append(("numpy", len(d))) or real(d, o, r)
+        sym,
+        "solve_batch_numpy",
+        lambda d, o, r, c=True: seen.append(("numpy", len(d))) or real(d, o, r, c),
     )
     backends = ["numpy"]
     if _block_kernels._kernels() is not None:
@@ -153,7 +155,9 @@ def test_skipped_members_are_not_factorised(monkeypatch):
         monkeypatch.setattr(
             _block_kernels.Schedule,
             "solve_batch",
-            lambda self, d, o, r: seen.append(("compiled", len(d))) or real_c(self, d, o, r),
+            lambda self, d, o, r, c=True: (
+                seen.append(("compiled", len(d))) or real_c(self, d, o, r, c)
+            ),
         )
     for backend in backends:
         monkeypatch.setenv("JAXSLAM_BLOCK_CHOLESKY", "numpy" if backend == "numpy" else "")
@@ -196,6 +200,53 @@ def test_chunked_and_threaded_factorisation_equals_the_whole_batch(monkeypatch):
         np.testing.assert_array_equal(ok, ok0)
         np.testing.assert_allclose(x, x0, rtol=1e-10, atol=1e-13)
         np.testing.assert_array_equal(np.isinf(rn), ~ok0)
+
+
+def test_unchecked_solves_equal_the_checked_ones(monkeypatch):
+    """``check=False`` (the LM loop's host solves) drops the backward-error test only: the same
+    x and ok as the checked solve, for the batch (NumPy, compiled, chunks of one member) and
+    the single-system block path; norms NaN where solved, inf where failed (an indefinite
+    member, a NaN right-hand side)."""
+    from jaxslam.graph import _block_kernels, _sparse
+
+    pattern, H, g = _pattern_and_systems(5, seed=11)
+    diag, off, b = np.array(H.diag), np.array(H.off), np.array(g)
+    diag[1, 3] -= 1e3 * np.eye(3)  # member 1 indefinite
+    b[4, 2, 1] = np.nan  # member 4: a NaN right-hand side
+    sym = pattern.block_cholesky()
+    want = [True, False, True, True, False]
+    runs = [("numpy", None)]
+    if _block_kernels._kernels() is not None:
+        runs += [("", None), ("", 72 * sym.num_slots)]  # whole batch; chunks of one member
+    for env, chunk in runs:
+        monkeypatch.setenv("JAXSLAM_BLOCK_CHOLESKY", env)
+        if chunk is not None:
+            monkeypatch.setattr(_block_kernels, "_CHUNK_BYTES", chunk)
+        x1, rn1, ok1 = sym.solve_batch(diag, off, b)
+        x2, rn2, ok2 = sym.solve_batch(diag, off, b, check=False)
+        np.testing.assert_array_equal(ok1, want)
+        np.testing.assert_array_equal(ok2, want)
+        np.testing.assert_array_equal(x2, x1)
+        assert np.isnan(rn2[ok2]).all() and np.isinf(rn2[~ok2]).all()
+        assert np.isfinite(rn1[ok1]).all() and np.isinf(rn1[~ok1]).all()
+    if _block_kernels._kernels() is not None:
+        monkeypatch.setenv("JAXSLAM_BLOCK_CHOLESKY", "")
+        monkeypatch.setenv("JAXSLAM_HOST_SOLVER", "block")
+        host = pattern.host_direct()
+        for m in range(5):
+            host._last = None
+            x1, rn1, ok1 = host.solve_many(diag[m], off[m], b[m][None])
+            x2, rn2, ok2 = host.solve_many(diag[m], off[m], b[m][None], check=False)
+            assert ok1[0] == ok2[0] == want[m]
+            np.testing.assert_array_equal(x2, x1)
+            assert np.isnan(rn2[0]) if want[m] else np.isinf(rn2[0])
+    # the LM loop's entry point passes it through the callback
+    monkeypatch.delenv("JAXSLAM_HOST_SOLVER", raising=False)
+    sol = jax.vmap(lambda h, r: _sparse._solve_direct(h, r, None, check=False))(
+        eqx.tree_at(lambda m: m.diag, H, jnp.asarray(diag)), jnp.asarray(b)
+    )
+    np.testing.assert_array_equal(np.asarray(sol.converged), want)
+    assert np.isnan(np.asarray(sol.residual_norm)[want]).all()
 
 
 def test_single_system_host_backends_agree_and_fail_alike(monkeypatch):

@@ -172,8 +172,7 @@ class FastSlamParams(eqx.Module):
         )
         check_value("match_step", self.match_step, lambda s: np.all(s > 0), "> 0")
         check_value("likelihood_scale", self.likelihood_scale, lambda s: s >= 0, ">= 0")
-        if not (isinstance(self.num_iterations, int) and self.num_iterations >= 0):
-            raise ValueError(f"num_iterations must be an int >= 0, got {self.num_iterations!r}")
+        _check_count("num_iterations", self.num_iterations)
         _check_refinements("match_refinements", self.match_refinements)
         for name in ("match_range", "max_distance"):
             v = getattr(self, name)
@@ -359,17 +358,25 @@ def match_scan(
     step = jnp.asarray(step).astype(dtype)
     if step.shape != (3,):
         raise ValueError(f"step must have shape (3,), got {step.shape}")
-    if not (isinstance(num_iterations, int) and num_iterations >= 0):
-        raise ValueError(f"num_iterations must be an int >= 0, got {num_iterations!r}")
+    _check_count("num_iterations", num_iterations)
     _check_refinements("refinements", refinements)
     D = jnp.asarray(dist_map).astype(dtype)
     score_fn = lambda x: grid.likelihood_field_log_prob(D, spec, x, ranges, angles, params)
     return _hill_climb(score_fn, pose, step, num_iterations, refinements)
 
 
+def _is_count(value) -> bool:
+    """An int ``>= 0`` that is not a bool (``True`` is not an iteration count)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def _check_count(name: str, value) -> None:
+    if not _is_count(value):
+        raise ValueError(f"{name} must be an int >= 0, got {value!r}")
+
+
 def _check_refinements(name: str, value) -> None:
-    ok = value is None or (isinstance(value, int) and not isinstance(value, bool) and value >= 0)
-    if not ok:
+    if not (value is None or _is_count(value)):
         raise ValueError(f"{name} must be None or an int >= 0, got {value!r}")
 
 

@@ -104,8 +104,9 @@ class Schedule:
         self.pcols = np.asarray(bc.pattern.cols, np.int64)
         self.num_slots = int(bc.num_slots)
 
-    def solve_batch(self, diag, off, b):
-        """As :meth:`._sparse._BlockCholesky.solve_batch`, compiled: ``(x, ‖Hx − b‖₂, ok)``.
+    def solve_batch(self, diag, off, b, check=True):
+        """As :meth:`._sparse._BlockCholesky.solve_batch`, compiled: ``(x, ‖Hx − b‖₂, ok)``
+        (``check=False``: no backward-error test, the norms NaN where ``ok``).
 
         The batch is split into equal contiguous pieces of at most about ``_CHUNK_BYTES`` of
         factor storage each (one member at a time, with the single-system kernels, when even two
@@ -124,7 +125,7 @@ class Schedule:
         pieces = max(threads, -(-B // per_chunk))  # equal pieces, at least one per thread
         bounds = np.linspace(0, B, pieces + 1).round().astype(int)
         spans = [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
-        run = lambda lh: self._solve_part(*(a[lh[0] : lh[1]] for a in (diag, off, b)))
+        run = lambda lh: self._solve_part(*(a[lh[0] : lh[1]] for a in (diag, off, b)), check)
         if threads < 2:
             outs = [run(lh) for lh in spans]
         else:
@@ -156,13 +157,15 @@ class Schedule:
             self.offs, self.orow, self.ocol, self.optr,
         )  # fmt: skip
 
-    def solve_checked(self, W, ok, diag, off, b):
+    def solve_checked(self, W, ok, diag, off, b, check=True):
         """``(x, ‖Hx − b‖₂, ok)`` for one right-hand side ``b (N, 3)`` from :meth:`factor_one`'s
         ``(W, ok)``, with the normwise backward-error test of the batch path (``x = 0`` and an
-        infinite norm where it fails)."""
+        infinite norm where it fails; ``check=False``: without it, the norm NaN where ``ok``)."""
         x = self.solve_one(W, b) if ok else np.zeros(np.shape(b))
         ok = ok and bool(np.all(np.isfinite(x)))
         x = x if ok else np.zeros_like(x)
+        if not check:
+            return x, (np.nan if ok else np.inf), ok
         rn, denom = self.residual_one(diag, off, x, b)
         ok = ok and rn <= 1e-8 * max(denom, np.finfo(float).tiny)
         return (x if ok else np.zeros_like(x)), (rn if ok else np.inf), ok
@@ -178,10 +181,10 @@ class Schedule:
         )  # fmt: skip
         return float(rn[0]), float(denom[0])
 
-    def _solve_part(self, diag, off, b):
+    def _solve_part(self, diag, off, b, check=True):
         if diag.shape[0] == 1:  # one member: the single-system kernels
             W, ok = self.factor_one(diag[0], off[0])
-            x, rn, ok = self.solve_checked(W, ok, diag[0], off[0], b[0])
+            x, rn, ok = self.solve_checked(W, ok, diag[0], off[0], b[0], check)
             return x[None], np.array([rn]), np.array([ok])
         k = _kernels()
         W = k["scatter"](diag, off, self.order, self.pair_slot, self.pair_flip, self.num_slots)
@@ -195,6 +198,8 @@ class Schedule:
         )
         ok &= np.all(np.isfinite(x), axis=(1, 2))
         x = np.where(ok[:, None, None], x, 0.0)
+        if not check:
+            return x, np.where(ok, np.nan, np.inf), ok
         rn, denom = k["residual"](diag, off, self.rows, self.pcols, x, b)
         ok &= rn <= 1e-8 * np.maximum(denom, np.finfo(float).tiny)
         x = np.where(ok[:, None, None], x, 0.0)

@@ -134,7 +134,7 @@ def gauss_newton_loop(
 
     def linear_solve(A, b, stopped):
         if linear == "direct":
-            sol = _solve_direct(A, b, stopped)
+            sol = _solve_direct(A, b, stopped, check=False)
             return sol.x, sol.converged
         sol = solve_pcg(A, b, rtol=pcg_rtol, max_steps=pcg_max_steps)
         # an inexact CG step is still a descent direction; the accept test guards it
@@ -152,8 +152,15 @@ def gauss_newton_loop(
         new_cost = cost(new)
         ok = ok & jnp.isfinite(new_cost)
         actual = s.cost - new_cost
-        # decrease of the undamped linear model: -(gᵀδ + ½ δᵀHδ)
-        pred = -(jnp.sum(g * delta) + 0.5 * jnp.sum(delta * matvec(H, delta)))
+        # decrease of the undamped linear model: -(gᵀδ + ½ δᵀHδ). A direct solve satisfies
+        # (H + λI) δ = -g to rounding, so δᵀHδ = -gᵀδ - λ‖δ‖² and the decrease is
+        # ½(-gᵀδ + λ‖δ‖²): a sum of two non-negative terms, without a product with H.
+        gd = jnp.sum(g * delta)
+        if linear == "direct":
+            lam_used = s.lam if solver == "lm" else c(0.0)
+            pred = 0.5 * (lam_used * jnp.sum(delta * delta) - gd)
+        else:  # an inexact CG step: the model evaluated
+            pred = -(gd + 0.5 * jnp.sum(delta * matvec(H, delta)))
         tol = jnp.maximum(atol, rtol * s.cost)
         negligible = ok & (jnp.abs(actual) <= tol) & (pred <= tol)
         rho = actual / jnp.where(pred > 0, pred, c(1.0))

@@ -583,10 +583,10 @@ class _BlockFactor:
         self._diag, self._off = diag, off
         self.W, self.ok = schedule.factor_one(diag, off)
 
-    def solve_checked(self, b):
+    def solve_checked(self, b, check=True):
         """``(x, ‖Hx − b‖₂, ok)`` for one right-hand side ``b (N, 3)``
         (:meth:`._block_kernels.Schedule.solve_checked`)."""
-        return self._s.solve_checked(self.W, self.ok, self._diag, self._off, b)
+        return self._s.solve_checked(self.W, self.ok, self._diag, self._off, b, check)
 
 
 class _CholmodFactor:
@@ -718,12 +718,14 @@ class _HostDirect:
         x, rn, ok = self.solve_many(diag, off, np.asarray(b)[None])
         return x[0], float(rn[0]), bool(ok[0])
 
-    def solve_many(self, diag, off, bs, skip=None):
+    def solve_many(self, diag, off, bs, skip=None, check=True):
         """Solve ``H x_k = b_k`` for a stack ``bs`` (K, ...) of right-hand sides with one
         factorisation of ``H``; returns ``(x (K, ...), residual norms (K,), ok (K,))``, with the
         normwise backward-error test; a failed solve gives ``x = 0`` and an infinite norm.
         ``skip`` (K,) booleans: right-hand sides not to solve (``x = 0``, norm 0, ``ok``); if
-        all are skipped, ``H`` is not factorised."""
+        all are skipped, ``H`` is not factorised. ``check=False`` drops the backward-error test
+        of the block Cholesky (see :func:`_solve_direct`; the norms are then NaN where ``ok``);
+        CHOLMOD's and SuperLU's solves are always tested."""
         bs = np.asarray(bs)
         K = bs.shape[0]
         xs, rns, oks = np.zeros(bs.shape), np.zeros(K), np.ones(K, bool)
@@ -736,7 +738,8 @@ class _HostDirect:
             return xs, rns, oks
         if isinstance(lu, _BlockFactor):
             for k in live:
-                x, rns[k], oks[k] = lu.solve_checked(np.asarray(bs[k], np.float64).reshape(-1, 3))
+                bk = np.asarray(bs[k], np.float64).reshape(-1, 3)
+                x, rns[k], oks[k] = lu.solve_checked(bk, check)
                 xs[k] = x.reshape(bs.shape[1:])
             return xs, rns, oks
         anorm = float(abs(A).sum(axis=0).max()) if A.nnz else 0.0
@@ -813,11 +816,22 @@ def solve_direct(
     return _solve_direct(H, b, None, throw=throw)
 
 
-def _solve_direct(H: BlockSparseMatrix, b, skip, *, throw: bool = False) -> SparseSolution:
+def _solve_direct(
+    H: BlockSparseMatrix, b, skip, *, throw: bool = False, check: bool = True
+) -> SparseSolution:
     """:func:`solve_direct`, with ``skip`` (a traced boolean scalar, or ``None``): ``True``
     returns ``x = 0`` (``converged``, residual 0) without a factorisation. The LM loop passes
     its members' stop flags, so that under ``vmap`` the host factorises only the members that
-    are still running (the others' results are discarded)."""
+    are still running (the others' results are discarded).
+
+    ``check=False`` (static; the LM loop's setting) drops the block Cholesky's backward-error
+    test (one more pass over ``H``; 3-8% of a batched FR079/CSAIL solve, 2026-12-21) and returns
+    NaN for the residual norms of the members solved. A Cholesky factorisation that completes
+    with positive pivots is backward stable whatever the conditioning of ``H`` (Higham,
+    *Accuracy and Stability of Numerical Algorithms*, Thm 10.3-10.4), so the test could fail
+    only on non-finite values, which ``converged`` already reports; the loop's acceptance test
+    judges every step besides. CHOLMOD's and SuperLU's solves are always tested (SuperLU's LU
+    without pivoting is not backward stable on indefinite ``H``)."""
     b = _check_rhs(H, b)
     _host_solver()  # a bad JAXSLAM_HOST_SOLVER: an error here, at trace time
     host = H.pattern.host_direct()
@@ -833,7 +847,7 @@ def _solve_direct(H: BlockSparseMatrix, b, skip, *, throw: bool = False) -> Spar
     def cb(diag, off, rhs, skip):
         diag, off, rhs, skip = (np.asarray(a) for a in (diag, off, rhs, skip))
         if diag.ndim == 3 and rhs.ndim == 2 and skip.ndim == 0:  # not under vmap
-            x, rn, ok = host.solve_many(diag, off, rhs[None], skip[None])
+            x, rn, ok = host.solve_many(diag, off, rhs[None], skip[None], check)
             return np.asarray(x[0], dt), np.asarray(rn[0], dt), np.asarray(ok[0])
         # under vmap (expand_dims): leading batch axes, size 1 where an operand is unbatched
         lead = np.broadcast_shapes(diag.shape[:-3], off.shape[:-3], rhs.shape[:-2], skip.shape)
@@ -846,9 +860,9 @@ def _solve_direct(H: BlockSparseMatrix, b, skip, *, throw: bool = False) -> Spar
             # one matrix, one or many right-hand sides (e.g. the block columns of marginals):
             # one factorisation (the host solver keeps its last factor), one pair of
             # triangular solves per right-hand side
-            x, rn, ok = host.solve_many(D[0], O[0], R, S)
+            x, rn, ok = host.solve_many(D[0], O[0], R, S, check)
         else:
-            x, rn, ok = H.pattern.block_cholesky().solve_batch(D, O, R, S)
+            x, rn, ok = H.pattern.block_cholesky().solve_batch(D, O, R, S, check)
         return (
             np.asarray(x, dt).reshape(lead + rhs.shape[-2:]),
             np.asarray(rn, dt).reshape(lead),
@@ -1145,7 +1159,7 @@ class _BlockCholesky:
                 y[:, u] += np.add.reduceat(v[:, o], st, axis=1)
         return y
 
-    def solve_batch(self, diag, off, b, skip=None):
+    def solve_batch(self, diag, off, b, skip=None, check=True):
         """Factor and solve ``B`` systems; ``(x, ‖Hx - b‖₂, ok)`` per member, with the normwise
         backward error test of :class:`_HostDirect` (``x = 0`` where it fails).
 
@@ -1155,7 +1169,9 @@ class _BlockCholesky:
         ``JAXSLAM_BLOCK_CHOLESKY=numpy``, as the NumPy code below (:meth:`solve_batch_numpy`).
 
         ``skip`` ``(B,)`` booleans (or ``None``): members not to solve, not factorised (``x = 0``,
-        norm 0, ``ok``); the solvers' loops under ``vmap`` skip the members that have stopped."""
+        norm 0, ``ok``); the solvers' loops under ``vmap`` skip the members that have stopped.
+        ``check=False``: no backward-error test (see :func:`_solve_direct`), the norms NaN where
+        ``ok``."""
         from . import _block_kernels
 
         b = np.asarray(b)
@@ -1172,15 +1188,15 @@ class _BlockCholesky:
         if _block_kernels.available():
             if self._schedule is None:
                 self._schedule = _block_kernels.Schedule(self)
-            out = self._schedule.solve_batch(diag, off, b)
+            out = self._schedule.solve_batch(diag, off, b, check)
         else:
-            out = self.solve_batch_numpy(diag, off, b)
+            out = self.solve_batch_numpy(diag, off, b, check)
         if live.size == B:
             return out
         x[live], rn[live], ok[live] = out
         return x, rn, ok
 
-    def solve_batch_numpy(self, diag, off, b):
+    def solve_batch_numpy(self, diag, off, b, check=True):
         """:meth:`solve_batch` in NumPy (one vectorised call per level and operation)."""
         diag = np.asarray(diag, np.float64)
         off = np.asarray(off, np.float64)
@@ -1189,6 +1205,8 @@ class _BlockCholesky:
         x = self.solve(W, b)
         ok &= np.all(np.isfinite(x), axis=(1, 2))
         x = np.where(ok[:, None, None], x, 0.0)
+        if not check:
+            return x, np.where(ok, np.nan, np.inf), ok
         res = self.matvec(diag, off, x) - b
         rn = np.sqrt(np.sum(res * res, axis=(1, 2)))
         p = self.pattern
