@@ -16,15 +16,17 @@ Host factorisation, selected with ``JAXSLAM_HOST_SOLVER`` in this one process: S
 keys) and the numba block Cholesky (``jaxslam_block`` keys), which is what ``graph.solve_sparse``
 uses by default when numba is importable.
 
-Latest (2026-12-20 23:17, the JSON; 2 cores, no other jobs, 5 interleaved rounds; ratio =
-jaxslam time / gtsam time): M3500 LM gtsam 264 ms vs block Cholesky 52 ms (0.20) / CHOLMOD 158 ms
-(0.60) / SuperLU 257 ms (0.97), GN 218 vs 52 (0.24); city10000 LM 1109 vs 364 (0.33) / 977 (0.88)
-/ 1545 (1.39), GN 1040 vs 347 (0.33); compile (the default backend's first call, the pattern's
-symbolic analysis included) 3.0-5.3 s. Three runs before it (23:04, 22:50, 22:26): M3500 LM
-0.23 / 0.20 / 0.22, city10000 LM 0.34 / 0.24 / 0.44 with the block Cholesky. Every final F
-equals gtsam's (68.95744, 255.9937) and the iteration counts match; the rows differ only in the
-host factorisation. Before the block backend (15:43 the same day, CHOLMOD the default): M3500 LM
-0.80, city10000 LM 1.07.
+Latest (2026-12-21 01:02, the JSON; 2 cores, no other jobs, 5 interleaved rounds; ratio =
+jaxslam time / gtsam time): M3500 LM gtsam 331 ms vs block Cholesky 48 ms (0.14) / CHOLMOD 191 ms
+(0.58) / SuperLU 167 ms (0.51), GN 215 vs 49 (0.23); city10000 LM 1289 vs 402 (0.31) / 1165
+(0.90) / 1590 (1.23), GN 994 vs 298 (0.30); compile (the default backend's first call, the
+pattern's symbolic analysis included) 4.4 / 4.3 s (LM), 3.2 / 3.0 s (GN). Since 2026-12-21 the
+loop's block Cholesky solves skip the backward-error test and the predicted decrease needs no
+product with H (``graph._lm``). Four runs the day before (2026-12-20 23:17, 23:04, 22:50,
+22:26): M3500 LM 0.20 / 0.23 / 0.20 / 0.22, city10000 LM 0.33 / 0.34 / 0.24 / 0.44 with the
+block Cholesky. Every final F equals gtsam's (68.95744, 255.9937) and the iteration counts
+match; the rows differ only in the host factorisation. Before the block backend (2026-12-20
+15:43, CHOLMOD the default): M3500 LM 0.80, city10000 LM 1.07.
 
 Run: ``python -m bench.posegraph [--graphs input_M3500_g2o.g2o,city10000.g2o]``. Needs
 JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph.json``.

@@ -20,14 +20,19 @@ Accuracy: each copy's final F vs gtsam's on the same copy.
 Run: ``python -m bench.posegraph_batch [--graphs FR079_P_toro.g2o,CSAIL_P_toro.g2o] [--batch 64]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph_batch.json``.
 
-Latest (2026-12-20 22:56, the JSON; 2-core CPU, no other jobs; 5 interleaved rounds), 64 copies,
-float64: FR079 gtsam 3.23 s sequential vs jaxslam 0.275 s with the numba block Cholesky (11.8x;
-host 49 ms) and 0.77 s with the NumPy one (4.2x); CSAIL 3.91 s vs 0.332 s (11.8x; host 57 ms) and
-1.07 s (3.7x); compile 6.9 / 5.3 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8
-(FR079) and 2.7e-7 (CSAIL) relative. Two runs before it: 22:27 9.7x / 14.3x (gtsam 3.08 / 5.06
-s), 22:48 9.6x / 7.6x (gtsam 2.43 / 2.39 s): gtsam's time moved 2x between runs, jaxslam's
-by ±11% (FR079, 0.255-0.317 s) and ±6% (CSAIL, 0.314-0.353 s), so the goal (>= 10x) is met in 3
-of 6. Since 16:53: the host skips the
+Latest (2026-12-21 01:26, the JSON; 2-core CPU, no other jobs; 5 interleaved rounds), 64 copies,
+float64: FR079 gtsam 2.70 s sequential vs jaxslam 0.319 s with the numba block Cholesky (8.5x;
+host 57 ms) and 0.65 s with the NumPy one (4.2x); CSAIL 4.49 s vs 0.349 s (12.9x; host 65 ms)
+and 0.92 s (4.9x); compile 6.8 / 7.7 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8
+(FR079) and 2.7e-7 (CSAIL) relative. CPU time (all threads; ``time.process_time``): gtsam 2.70 /
+4.39 s vs 0.32 / 0.53 s (8.5x / 8.2x). The four runs before it that day, with the same code:
+00:49 7.9x / 6.6x (gtsam 2.13 / 4.00 s), 00:57 10.0x / 9.7x (1.25 / 2.93 s), 00:58 6.4x /
+9.6x (1.71 / 3.59 s), 01:01 11.1x / 13.1x (4.06 / 6.45 s; CPU time 7.8x / 11.4x). The machine's
+speed moved between (and within) runs: gtsam's time by 3.2x (FR079), ours by 2.9x (0.125-0.365
+s), not in step, so the ratio ranged 6.4-13.1x and the goal (>= 10x) is met in 5 of 10. The
+same day at 00:32, before the loop's host solves dropped their backward-error test
+(``graph._lm``; 3-8% measured in one process): 7.3x / 7.9x. The day before (2026-12-20 22:27,
+22:48, 22:56): 9.7x / 14.3x, 9.6x / 7.6x, 11.8x / 11.8x. Since 2026-12-20 16:53: the host skips the
 members that have stopped (CSAIL's copies take 4-7 steps: the loop runs 7 for the batch), and
 factorises the rest in chunks of about 4 MB of factor storage (L3-resident; FR079, 64 systems on
 2 threads: 6-9 ms against 11-12 ms). Where the time goes (FR079, 4 LM steps, 0.215 s in a
@@ -37,7 +42,13 @@ not kept: other forms of the Jacobians (reverse mode, jax.linearize, an optimisa
 the primal values, a chain through between(x_i, x_j), six jvps): none faster; elementwise
 products instead of the 3x3 dots: 2x slower; compacting the batch as members stop (a custom_vmap
 rule running the loop on B, then B/2, then B/4 members): 0-16% faster but the compile doubled
-(11-15 s). Earlier, the same day at 16:53: 9.1x / 8.7x (host 50 / 85 ms); with the normal
+(11-15 s); the batch as a ``lax.map`` over chunks of 32, 16 or 8 members (one compiled body, each
+chunk stopping at its own slowest member): from 5% faster (CSAIL, chunks of 32) to 18% slower
+(chunks of 16; 2026-12-21, in one process); two independent halves: 6% / 16% faster (FR079 /
+CSAIL) in one run, 5% faster / 12% slower in another, with a 15-47% longer first call; a work
+queue of B/2 slots refilled as members stop, simulated on the step counts: no fewer member-steps
+for FR079, 13% fewer for CSAIL; the residuals taken from the Jacobians' ``jacfwd``
+(``has_aux``): 2-4% slower. On 2026-12-20 at 16:53: 9.1x / 8.7x (host 50 / 85 ms); with the normal
 equations assembled by ``segment_sum`` (XLA:CPU scatters; now gathers, ``_static_segment_sum``):
 2.7x / 2.6x. A JAX block Cholesky (the same level schedule, gathers and scatter-adds unrolled per
 level) was tried and was slower (0.31 s to factorise, after 15-35 s of compilation).
@@ -66,6 +77,28 @@ def _gtsam_graph(gtsam, i, j, z, info, pose0):
     sig = gtsam.noiseModel.Diagonal.Variances(np.array([1e-6, 1e-6, 1e-8]))
     with_prior.add(gtsam.PriorFactorPose2(0, gtsam.Pose2(*pose0), sig))
     return g, with_prior
+
+
+def _cpu_stat():
+    """The aggregate ``cpu`` line of ``/proc/stat`` (jiffies), or ``None`` off Linux."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+
+
+def _steal_fraction(a, b):
+    """The share of the machine's CPU time the hypervisor took (``steal``) between two
+    :func:`_cpu_stat` readings: a noisy neighbour shows here."""
+    if a is None or b is None or len(a) < 8:
+        return None
+    d = [y - x for x, y in zip(a, b)]
+    return d[7] / sum(d) if sum(d) > 0 else None
+
+
+def _pct(v):
+    return "n/a" if v is None else f"{100 * v:.0f}%"
 
 
 def main(argv=None):
@@ -145,18 +178,23 @@ def main(argv=None):
         sym.solve_batch = timed_solve_batch
         backends = ["compiled", "numpy"] if _block_kernels.available() else ["numpy"]
         wall = {k: [] for k in ["gtsam", *backends]}
+        cpu = {k: [] for k in ["gtsam", *backends]}  # CPU seconds of all the process's threads
         host = {k: [] for k in backends}
+        stat0 = _cpu_stat()
         for _ in range(args.repeats):  # interleaved rounds; least time of each
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             run_gtsam()
             wall["gtsam"].append(time.perf_counter() - t0)
+            cpu["gtsam"].append(time.process_time() - c0)
             for k in backends:
                 os.environ["JAXSLAM_BLOCK_CHOLESKY"] = "numpy" if k == "numpy" else ""
                 host_s[0] = 0.0
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 jax.block_until_ready(solve(graphs, starts))
                 wall[k].append(time.perf_counter() - t0)
+                cpu[k].append(time.process_time() - c0)
                 host[k].append(host_s[0])
+        steal = _steal_fraction(stat0, _cpu_stat())
         os.environ["JAXSLAM_BLOCK_CHOLESKY"] = env_saved
         del sym.solve_batch
         t_gt = min(wall["gtsam"])
@@ -164,6 +202,7 @@ def main(argv=None):
             k: {
                 "steady_s": min(wall[k]),
                 "median_s": statistics.median(wall[k]),
+                "cpu_s": min(cpu[k]),
                 "host_block_cholesky_s": host[k][int(np.argmin(wall[k]))],
             }
             for k in backends
@@ -178,6 +217,7 @@ def main(argv=None):
             "gtsam": {
                 "steady_s": t_gt,
                 "median_s": statistics.median(wall["gtsam"]),
+                "cpu_s": min(cpu["gtsam"]),
                 "final_error_mean": float(F_gt.mean()),
             },
             "jaxslam": {
@@ -194,6 +234,10 @@ def main(argv=None):
             "final_error_max_rel_diff": float(rel.max()),
             "speedup_gtsam_over_jaxslam": ratio,
             "speedup_by_host_backend": {k: t_gt / v["steady_s"] for k, v in js.items()},
+            # gtsam's CPU time over ours (both cores' time counted for ours): the part of the
+            # speed-up that does not come from the second core
+            "cpu_ratio_gtsam_over_jaxslam": min(cpu["gtsam"]) / best["cpu_s"],
+            "steal_fraction": steal,
         }
         out[name] = rec
         per = ", ".join(
@@ -204,7 +248,9 @@ def main(argv=None):
         print(
             f"{name} x{B}: gtsam {1e3 * t_gt:.0f} ms sequential | jaxslam vmap {per}; compile "
             f"{rec['jaxslam']['compile_s']:.1f} s, {rec['jaxslam']['converged']}/{B} converged | "
-            f"F mean {F_gt.mean():.6g} vs {F_js.mean():.6g}, max rel diff {rel.max():.1e}",
+            f"F mean {F_gt.mean():.6g} vs {F_js.mean():.6g}, max rel diff {rel.max():.1e} | CPU "
+            f"time gtsam {min(cpu['gtsam']):.2f} s vs {best['cpu_s']:.2f} s "
+            f"({rec['cpu_ratio_gtsam_over_jaxslam']:.1f}x); steal {_pct(steal)}",
             flush=True,
         )
     path = write_result("posegraph_batch", {"graphs": out, "repeats": args.repeats})
