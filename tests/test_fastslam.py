@@ -787,5 +787,11 @@ def test_bad_gmapping_options_are_clear_errors(laser_run):
         _params(run, motion_noise=(0.1, 0.2))
     with pytest.raises(ValueError, match="update_distance"):
         _params(run, update_distance=-1.0)
-    with pytest.raises(ValueError, match="kernel_size"):
-        _params(run, kernel_size=-1)
+    for bad in (-1, True, 2.0):  # a bool is not a size
+        with pytest.raises(ValueError, match="kernel_size must be an int >= 0"):
+            _params(run, kernel_size=bad)
+        with pytest.raises(ValueError, match="kernel_size must be an int >= 0"):
+            fastslam.kernel_score(
+                np.zeros((4, 4)), grid.GridSpec(origin=np.zeros(2), resolution=0.1, shape=(4, 4)),
+                np.zeros(3), np.ones(1), np.zeros(1), kernel_size=bad,
+            )  # fmt: skip

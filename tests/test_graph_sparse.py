@@ -357,8 +357,9 @@ def test_bad_input_names_the_argument():
         sparse.solve_pcg(H, jnp.zeros((2, 3)))
     with pytest.raises(ValueError, match="v must have shape"):
         sparse.matvec(H, jnp.zeros(9))
-    with pytest.raises(ValueError, match="max_steps"):
-        sparse.solve_pcg(H, g, max_steps=0)
+    for bad in (0, True, 2.5):  # a bool is not a step count
+        with pytest.raises(ValueError, match="max_steps"):
+            sparse.solve_pcg(H, g, max_steps=bad)
 
 
 # --------------------------------------------------------------------------------------------

@@ -64,7 +64,7 @@ def kernel_score(
     g = jnp.asarray(grid_logodds)
     if g.shape != spec.shape:
         raise ValueError(f"grid_logodds must have the spec's shape {spec.shape}, got {g.shape}")
-    if not (isinstance(kernel_size, int) and kernel_size >= 0):
+    if isinstance(kernel_size, bool) or not (isinstance(kernel_size, int) and kernel_size >= 0):
         raise ValueError(f"kernel_size must be an int >= 0, got {kernel_size!r}")
     dtype = g.dtype
     pose = jnp.asarray(pose).astype(dtype)

@@ -182,8 +182,7 @@ class FastSlamParams(eqx.Module):
             raise ValueError(f"resample_threshold must be in [0, 1], got {self.resample_threshold}")
         if self.scorer not in ("field", "kernel"):
             raise ValueError(f"scorer must be 'field' or 'kernel', got {self.scorer!r}")
-        if not (isinstance(self.kernel_size, int) and self.kernel_size >= 0):
-            raise ValueError(f"kernel_size must be an int >= 0, got {self.kernel_size!r}")
+        _check_count("kernel_size", self.kernel_size)
         if self.motion_noise.shape != (4,):
             raise ValueError(
                 "motion_noise must have shape (4,) as (srr, srt, str, stt), "

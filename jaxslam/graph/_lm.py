@@ -154,7 +154,8 @@ def gauss_newton_loop(
         actual = s.cost - new_cost
         # decrease of the undamped linear model: -(gᵀδ + ½ δᵀHδ). A direct solve satisfies
         # (H + λI) δ = -g to rounding, so δᵀHδ = -gᵀδ - λ‖δ‖² and the decrease is
-        # ½(-gᵀδ + λ‖δ‖²): a sum of two non-negative terms, without a product with H.
+        # ½(-gᵀδ + λ‖δ‖²): a sum of two terms non-negative in exact arithmetic (SPD H + λI),
+        # without a product with H.
         gd = jnp.sum(g * delta)
         if linear == "direct":
             lam_used = s.lam if solver == "lm" else c(0.0)

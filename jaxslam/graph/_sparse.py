@@ -434,7 +434,8 @@ class SparseSolution(eqx.Module):
         num_steps: CG iterations (0 for the direct solve).
         residual_norm: ``‖H x - b‖₂``.
         converged: ``True`` when the tolerance was met (CG) or the factorisation succeeded with a
-            small backward error (direct).
+            small backward error (direct; the solvers' loops skip that test, see
+            ``_solve_direct``).
     """
 
     x: Float[Array, "num_poses 3"]
@@ -516,7 +517,7 @@ def solve_pcg(
     b = _check_rhs(H, b)
     if rtol is None:
         rtol = _default_rtol(b.dtype)
-    if not (isinstance(max_steps, int) and max_steps >= 1):
+    if isinstance(max_steps, bool) or not (isinstance(max_steps, int) and max_steps >= 1):
         raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
     if not (rtol >= 0 and atol >= 0):
         raise ValueError(f"rtol and atol must be >= 0, got rtol={rtol}, atol={atol}")
@@ -826,12 +827,17 @@ def _solve_direct(
 
     ``check=False`` (static; the LM loop's setting) drops the block Cholesky's backward-error
     test (one more pass over ``H``; 3-8% of a batched FR079/CSAIL solve, 2026-12-21) and returns
-    NaN for the residual norms of the members solved. A Cholesky factorisation that completes
-    with positive pivots is backward stable whatever the conditioning of ``H`` (Higham,
-    *Accuracy and Stability of Numerical Algorithms*, Thm 10.3-10.4), so the test could fail
-    only on non-finite values, which ``converged`` already reports; the loop's acceptance test
-    judges every step besides. CHOLMOD's and SuperLU's solves are always tested (SuperLU's LU
-    without pivoting is not backward stable on indefinite ``H``)."""
+    NaN for the residual norms of the members solved. For a finite symmetric ``H`` (the loops'
+    ``JᵀJ`` plus diagonal terms; the kernels read only the lower triangle) a Cholesky
+    factorisation that completes with positive pivots is backward stable whatever the
+    conditioning (Higham, *Accuracy and Stability of Numerical Algorithms*, Thm 10.3-10.4, for
+    the scalar algorithm; this one applies explicit 3x3 pivot inverses): on the starting
+    systems of city10000, M3500b and INTEL the backward error was 4e-23 to 8e-21 against the
+    test's 1e-8, and in about 6,000 ill-conditioned or barely indefinite random systems the
+    test never failed where the pivots passed (2026-12-21 review). Non-finite values fail the
+    pivot and finiteness checks either way, and the loop's acceptance test judges every step
+    besides. CHOLMOD's and SuperLU's solves are always tested (SuperLU's LU without pivoting is
+    not backward stable on indefinite ``H``)."""
     b = _check_rhs(H, b)
     _host_solver()  # a bad JAXSLAM_HOST_SOLVER: an error here, at trace time
     host = H.pattern.host_direct()
