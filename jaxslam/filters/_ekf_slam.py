@@ -49,8 +49,9 @@ class EkfSlamState(eqx.Module):
         return Gaussian(mean=self.mean[..., :3], cov=self.cov[..., :3, :3])
 
     @property
-    def landmarks(self) -> Float[Array, "max_landmarks 2"]:
-        """Landmark means, one row per slot (rows of unseen slots are 0)."""
+    def landmarks(self) -> Float[Array, "*batch max_landmarks 2"]:
+        """Landmark means, one row per slot (rows of unseen slots are 0); a batched state (the
+        per-step states of a run, a vmapped batch) gives its leading axes too."""
         return self.mean[..., 3:].reshape(*self.mean.shape[:-1], -1, 2)
 
 
