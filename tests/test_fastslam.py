@@ -218,9 +218,9 @@ def test_match_scan_gmapping_stop(laser_run, true_map):
     with pytest.raises(ValueError, match="match_refinements must be None or an int >= 0"):
         _params(run, match_refinements=2.0)
     for bad in (True, -1, 2.0):  # a bool is not an iteration count (nor for the refinements)
-        with pytest.raises(ValueError, match="num_iterations must be an int >= 0"):
+        with pytest.raises(ValueError, match="num_iterations must be a Python int >= 0"):
             match(starts[0], bad, None)
-        with pytest.raises(ValueError, match="num_iterations must be an int >= 0"):
+        with pytest.raises(ValueError, match="num_iterations must be a Python int >= 0"):
             _params(run, num_iterations=bad)
     with pytest.raises(ValueError, match="refinements must be None or an int >= 0"):
         match(starts[0], 5, True)
@@ -788,9 +788,9 @@ def test_bad_gmapping_options_are_clear_errors(laser_run):
     with pytest.raises(ValueError, match="update_distance"):
         _params(run, update_distance=-1.0)
     for bad in (-1, True, 2.0):  # a bool is not a size
-        with pytest.raises(ValueError, match="kernel_size must be an int >= 0"):
+        with pytest.raises(ValueError, match="kernel_size must be a Python int >= 0"):
             _params(run, kernel_size=bad)
-        with pytest.raises(ValueError, match="kernel_size must be an int >= 0"):
+        with pytest.raises(ValueError, match="kernel_size must be a Python int >= 0"):
             fastslam.kernel_score(
                 np.zeros((4, 4)), grid.GridSpec(origin=np.zeros(2), resolution=0.1, shape=(4, 4)),
                 np.zeros(3), np.ones(1), np.zeros(1), kernel_size=bad,

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import grid
+from ..sim._checks import check_static_int
 
 
 def kernel_score(
@@ -64,8 +65,7 @@ def kernel_score(
     g = jnp.asarray(grid_logodds)
     if g.shape != spec.shape:
         raise ValueError(f"grid_logodds must have the spec's shape {spec.shape}, got {g.shape}")
-    if isinstance(kernel_size, bool) or not (isinstance(kernel_size, int) and kernel_size >= 0):
-        raise ValueError(f"kernel_size must be an int >= 0, got {kernel_size!r}")
+    kernel_size = check_static_int("kernel_size", kernel_size, 0)
     dtype = g.dtype
     pose = jnp.asarray(pose).astype(dtype)
     if pose.shape != (3,):

@@ -48,7 +48,7 @@ from .. import geometry, grid, models
 from .._linalg import psd_factor
 from .._types import PRNGKey
 from ..grid._mapping import _integrate_scans
-from ..sim._checks import check_value, concrete
+from ..sim._checks import check_static_int, check_value, concrete
 from ._kernel import _kernel_score
 from ._particles import ParticleSet, best_particle, effective_sample_size, normalize_log_weights
 from ._resample import _resample_if
@@ -172,7 +172,7 @@ class FastSlamParams(eqx.Module):
         )
         check_value("match_step", self.match_step, lambda s: np.all(s > 0), "> 0")
         check_value("likelihood_scale", self.likelihood_scale, lambda s: s >= 0, ">= 0")
-        _check_count("num_iterations", self.num_iterations)
+        check_static_int("num_iterations", self.num_iterations, 0, "the loop's length")
         _check_refinements("match_refinements", self.match_refinements)
         for name in ("match_range", "max_distance"):
             v = getattr(self, name)
@@ -182,7 +182,7 @@ class FastSlamParams(eqx.Module):
             raise ValueError(f"resample_threshold must be in [0, 1], got {self.resample_threshold}")
         if self.scorer not in ("field", "kernel"):
             raise ValueError(f"scorer must be 'field' or 'kernel', got {self.scorer!r}")
-        _check_count("kernel_size", self.kernel_size)
+        check_static_int("kernel_size", self.kernel_size, 0)
         if self.motion_noise.shape != (4,):
             raise ValueError(
                 "motion_noise must have shape (4,) as (srr, srt, str, stt), "
@@ -357,25 +357,16 @@ def match_scan(
     step = jnp.asarray(step).astype(dtype)
     if step.shape != (3,):
         raise ValueError(f"step must have shape (3,), got {step.shape}")
-    _check_count("num_iterations", num_iterations)
+    num_iterations = check_static_int("num_iterations", num_iterations, 0, "the loop's length")
     _check_refinements("refinements", refinements)
     D = jnp.asarray(dist_map).astype(dtype)
     score_fn = lambda x: grid.likelihood_field_log_prob(D, spec, x, ranges, angles, params)
     return _hill_climb(score_fn, pose, step, num_iterations, refinements)
 
 
-def _is_count(value) -> bool:
-    """An int ``>= 0`` that is not a bool (``True`` is not an iteration count)."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
-
-
-def _check_count(name: str, value) -> None:
-    if not _is_count(value):
-        raise ValueError(f"{name} must be an int >= 0, got {value!r}")
-
-
 def _check_refinements(name: str, value) -> None:
-    if not (value is None or _is_count(value)):
+    ok = value is None or (isinstance(value, int) and not isinstance(value, bool) and value >= 0)
+    if not ok:
         raise ValueError(f"{name} must be None or an int >= 0, got {value!r}")
 
 

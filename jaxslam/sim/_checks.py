@@ -60,10 +60,12 @@ def check_cov(name: str, value, n: int) -> None:
         ) from None
 
 
-def check_static_int(name: str, value, minimum: int) -> int:
+def check_static_int(name: str, value, minimum: int, sets: str = "a shape") -> int:
+    """``int(value)`` for an int (not a bool) ``>= minimum``, else a ``ValueError`` naming
+    ``name``; ``sets`` says what the static value fixes (for the message)."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
         raise ValueError(
-            f"{name} must be a Python int >= {minimum} (it is static: it sets a shape), "
+            f"{name} must be a Python int >= {minimum} (it is static: it sets {sets}), "
             f"got {value!r}"
         )
     return int(value)
