@@ -63,6 +63,7 @@ def _kernels():
                 "scatter1": nbk.scatter1,
                 "factor1": nbk.factor1,
                 "solve1": nbk.solve1,
+                "assemble": nbk.assemble,
             }
     return _CACHE["k"]
 
@@ -103,6 +104,19 @@ class Schedule:
         self.rows = np.asarray(bc.pattern.rows, np.int64)
         self.pcols = np.asarray(bc.pattern.cols, np.int64)
         self.num_slots = int(bc.num_slots)
+        # per edge, for the assembly from edges: poses, diagonal slots, pair slot and whether
+        # that slot holds (J_iᵀJ_j)ᵀ (the pair stores block (min, max), the slot its lower one)
+        p = bc.pattern
+        self.num_poses = int(p.num_poses)
+        self.inv = np.asarray(bc.inv, np.int64)
+        self.ei = np.asarray(p.edge_i, np.int64)
+        self.ej = np.asarray(p.edge_j, np.int64)
+        self.esame = self.ei == self.ej
+        pslot = np.concatenate([self.pair_slot, np.zeros(1, np.int64)])  # i == j: no pair
+        pflip = np.concatenate([self.pair_flip, np.zeros(1, np.bool_)])
+        ep = np.asarray(p.edge_pair, np.int64)
+        self.esi, self.esj, self.esp = self.inv[self.ei], self.inv[self.ej], pslot[ep]
+        self.etr = (self.ei > self.ej) != pflip[ep]
 
     def solve_batch(self, diag, off, b, check=True):
         """As :meth:`._sparse._BlockCholesky.solve_batch`, compiled: ``(x, ‖Hx − b‖₂, ok)``
@@ -119,21 +133,76 @@ class Schedule:
         b = np.ascontiguousarray(b, np.float64)
         if off.shape[1] == 0:
             off = np.zeros((diag.shape[0], 0, 3, 3))
-        B = diag.shape[0]
+        run = lambda lo, hi: self._solve_part(diag[lo:hi], off[lo:hi], b[lo:hi], check)
+        return self._chunked(diag.shape[0], run)
+
+    def _chunked(self, B, run):
+        """``run(lo, hi)`` over equal contiguous pieces of a batch of ``B`` (see
+        :meth:`solve_batch`), on threads where the batch is large enough; the pieces' outputs
+        concatenated."""
         threads = max(1, min(_cores(), B // _MIN_PER_THREAD))
         per_chunk = max(1, _CHUNK_BYTES // (72 * self.num_slots))  # members per chunk at most
         pieces = max(threads, -(-B // per_chunk))  # equal pieces, at least one per thread
         bounds = np.linspace(0, B, pieces + 1).round().astype(int)
         spans = [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:]) if hi > lo]
-        run = lambda lh: self._solve_part(*(a[lh[0] : lh[1]] for a in (diag, off, b)), check)
         if threads < 2:
-            outs = [run(lh) for lh in spans]
+            outs = [run(*lh) for lh in spans]
         else:
             from concurrent.futures import ThreadPoolExecutor
 
             with ThreadPoolExecutor(threads) as ex:
-                outs = list(ex.map(run, spans))
+                outs = list(ex.map(lambda lh: run(*lh), spans))
         return tuple(np.concatenate(z) for z in zip(*outs))
+
+    def solve_edges_batch(self, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam):
+        """Assemble and solve ``B`` systems from their edges: ``(H + λI) x = −g`` with ``H =
+        Σ JᵀJ`` and ``g = Σ Jᵀr`` over the edges with ``mask``, plus ``add_H``/``add_g`` at the
+        poses ``add_idx`` (distinct) and an identity block with a zero gradient at the poses
+        with ``fixed``. Inputs with a leading batch axis: ``r (B, E, 3)``, ``Ji``/``Jj (B, E, 3,
+        3)``, ``mask (B, E)``, ``add_H (B, K, 3, 3)``, ``add_g (B, K, 3)``, ``fixed (B, N)``,
+        ``lam (B,)``. Returns ``(x (B, N, 3), gᵀx (B,), ok (B,))``: ``ok`` where the assembled
+        system was finite and every pivot positive (no backward-error test: the loops' setting,
+        see ``_sparse._solve_direct``), ``x = 0`` and ``gᵀx = 0`` elsewhere. Chunked and
+        threaded as :meth:`solve_batch`; a batch of one uses the single-system kernels."""
+        args = [np.ascontiguousarray(a, dt) for a, dt in (
+            (r, np.float64), (Ji, np.float64), (Jj, np.float64), (mask, np.bool_),
+            (add_H, np.float64), (add_g, np.float64), (fixed, np.bool_), (lam, np.float64),
+        )]  # fmt: skip
+        idx = np.asarray(add_idx, np.int64)
+        run = lambda lo, hi: self._edges_part(*(a[lo:hi] for a in args), idx)
+        return self._chunked(args[0].shape[0], run)
+
+    def _edges_part(self, r, Ji, Jj, mask, add_H, add_g, fixed, lam, add_idx):
+        k, N = _kernels(), self.num_poses
+        geo = (self.order, self.esi, self.esj, self.esp, self.etr, self.esame)
+        sched = (self.cols, self.lptr, self.offs, self.orow, self.ocol, self.optr)
+        upd = (self.ua, self.ub, self.ut, self.uptr)
+        slots, d = self.inv[add_idx], np.arange(3)
+        if r.shape[0] == 1:  # one member: the single-system kernels
+            W, g = k["assemble"](r, Ji, Jj, mask, *geo, self.num_slots)
+            W, g = W.reshape(-1, 9), g[0]  # a batch of one: the single-system storage
+            W[slots] += add_H[0].reshape(-1, 9)
+            g[add_idx] += add_g[0]
+            W[:N, 4 * d] += (fixed[0][self.order].astype(np.float64) + lam[0])[:, None]
+            g[fixed[0]] = 0.0
+            ok = bool(np.all(np.isfinite(W)) and np.all(np.isfinite(g)))
+            ok = ok and bool(k["factor1"](W, *sched, *upd))
+            x = k["solve1"](W, -g, self.order, *sched) if ok else np.zeros_like(g)
+            ok = ok and bool(np.all(np.isfinite(x)))
+            x = x if ok else np.zeros_like(x)
+            return x[None], np.array([np.sum(g * x) if ok else 0.0]), np.array([ok])
+        W, g = k["assemble"](r, Ji, Jj, mask, *geo, self.num_slots)
+        W[slots] += np.moveaxis(add_H, 0, -1)
+        g[:, add_idx] += add_g
+        W[:N, d, d, :] += (fixed[:, self.order].T.astype(np.float64) + lam[None, :])[:, None, :]
+        g[fixed] = 0.0
+        ok = np.all(np.isfinite(W), axis=(0, 1, 2)) & np.all(np.isfinite(g), axis=(1, 2))
+        ok &= k["factor"](W, *sched, *upd)
+        x = k["solve"](W, -g, self.order, *sched)
+        ok &= np.all(np.isfinite(x), axis=(1, 2))
+        x = np.where(ok[:, None, None], x, 0.0)
+        gd = np.sum(np.where(ok[:, None, None], g, 0.0) * x, axis=(1, 2))  # g may be NaN
+        return x, gd, ok
 
     def factor_one(self, diag, off):
         """Factorise one system, ``diag (N, 3, 3)``, ``off (P, 3, 3)``: ``(W, ok)`` with ``W``

@@ -305,3 +305,115 @@ def solve1(W, rhs, order, cols, lptr, offs, orow, ocol, optr):
         for r in range(3):
             x[order[k], r] = y[k, r]
     return x
+
+
+# -- assembly from edges: ``H = Σ JᵀJ`` and ``g = Σ Jᵀr`` straight into the factor storage -------
+
+
+@jit
+def assemble(r, Ji, Jj, mask, order, si, sj, sp, tr, same, num_slots):
+    """``W (num_slots, 3, 3, B)`` (the input of :func:`factor`: ``H = Σ JᵀJ`` over the edges
+    with ``mask``, fill slots zero) and ``g (B, N, 3) = Σ Jᵀr`` in pose order, from ``r (B, E,
+    3)``, ``Ji``/``Jj (B, E, 3, 3)`` and ``mask (B, E)``. Edge ``e`` adds ``J_iᵀJ_i`` and
+    ``J_jᵀJ_j`` to the diagonal slots ``si[e]``, ``sj[e]``, ``J_iᵀJ_j`` to its pair's slot
+    ``sp[e]`` (transposed where ``tr[e]``), ``J_iᵀr`` and ``J_jᵀr`` to ``g``; an edge with
+    ``same[e]`` (``i == j``) adds ``(J_i + J_j)ᵀ(J_i + J_j)`` and ``(J_i + J_j)ᵀr`` only. Masked
+    edges are skipped, whatever their values. ``order[k]``: the pose of diagonal slot ``k``.
+
+    Each member is accumulated in buffers of its own (rows contiguous; only the lower triangle
+    of a diagonal block, mirrored at the end), then copied into the batch-last storage. For one
+    system, ``W.reshape(num_slots, 9)`` of a batch of one is :func:`factor1`'s storage. (A
+    helper called per edge ran 1.5-2x slower than this body written out, 2026-12-21.)"""
+    B, N = r.shape[0], order.shape[0]
+    W = np.empty((num_slots, 3, 3, B))
+    g = np.empty((B, N, 3))
+    Wb = np.empty((num_slots, 9))
+    gs = np.empty((N, 3))  # slot order
+    for b in range(B):
+        Wb[:] = 0.0
+        gs[:] = 0.0
+        for e in range(r.shape[1]):
+            if not mask[b, e]:
+                continue
+            a_s, c_s = si[e], sj[e]
+            r0, r1, r2 = r[b, e, 0], r[b, e, 1], r[b, e, 2]
+            a0, a1, a2 = Ji[b, e, 0, 0], Ji[b, e, 0, 1], Ji[b, e, 0, 2]
+            a3, a4, a5 = Ji[b, e, 1, 0], Ji[b, e, 1, 1], Ji[b, e, 1, 2]
+            a6, a7, a8 = Ji[b, e, 2, 0], Ji[b, e, 2, 1], Ji[b, e, 2, 2]
+            c0, c1, c2 = Jj[b, e, 0, 0], Jj[b, e, 0, 1], Jj[b, e, 0, 2]
+            c3, c4, c5 = Jj[b, e, 1, 0], Jj[b, e, 1, 1], Jj[b, e, 1, 2]
+            c6, c7, c8 = Jj[b, e, 2, 0], Jj[b, e, 2, 1], Jj[b, e, 2, 2]
+            if same[e]:  # i == j: one diagonal block of J_i + J_j
+                a0 += c0
+                a1 += c1
+                a2 += c2
+                a3 += c3
+                a4 += c4
+                a5 += c5
+                a6 += c6
+                a7 += c7
+                a8 += c8
+            gs[a_s, 0] += a0 * r0 + a3 * r1 + a6 * r2
+            gs[a_s, 1] += a1 * r0 + a4 * r1 + a7 * r2
+            gs[a_s, 2] += a2 * r0 + a5 * r1 + a8 * r2
+            w = Wb[a_s]
+            w[0] += a0 * a0 + a3 * a3 + a6 * a6
+            w[3] += a1 * a0 + a4 * a3 + a7 * a6
+            w[4] += a1 * a1 + a4 * a4 + a7 * a7
+            w[6] += a2 * a0 + a5 * a3 + a8 * a6
+            w[7] += a2 * a1 + a5 * a4 + a8 * a7
+            w[8] += a2 * a2 + a5 * a5 + a8 * a8
+            if same[e]:
+                continue
+            gs[c_s, 0] += c0 * r0 + c3 * r1 + c6 * r2
+            gs[c_s, 1] += c1 * r0 + c4 * r1 + c7 * r2
+            gs[c_s, 2] += c2 * r0 + c5 * r1 + c8 * r2
+            w = Wb[c_s]
+            w[0] += c0 * c0 + c3 * c3 + c6 * c6
+            w[3] += c1 * c0 + c4 * c3 + c7 * c6
+            w[4] += c1 * c1 + c4 * c4 + c7 * c7
+            w[6] += c2 * c0 + c5 * c3 + c8 * c6
+            w[7] += c2 * c1 + c5 * c4 + c8 * c7
+            w[8] += c2 * c2 + c5 * c5 + c8 * c8
+            h0 = a0 * c0 + a3 * c3 + a6 * c6
+            h1 = a0 * c1 + a3 * c4 + a6 * c7
+            h2 = a0 * c2 + a3 * c5 + a6 * c8
+            h3 = a1 * c0 + a4 * c3 + a7 * c6
+            h4 = a1 * c1 + a4 * c4 + a7 * c7
+            h5 = a1 * c2 + a4 * c5 + a7 * c8
+            h6 = a2 * c0 + a5 * c3 + a8 * c6
+            h7 = a2 * c1 + a5 * c4 + a8 * c7
+            h8 = a2 * c2 + a5 * c5 + a8 * c8
+            w = Wb[sp[e]]
+            if tr[e]:  # the slot holds (J_iᵀJ_j)ᵀ
+                w[0] += h0
+                w[1] += h3
+                w[2] += h6
+                w[3] += h1
+                w[4] += h4
+                w[5] += h7
+                w[6] += h2
+                w[7] += h5
+                w[8] += h8
+            else:
+                w[0] += h0
+                w[1] += h1
+                w[2] += h2
+                w[3] += h3
+                w[4] += h4
+                w[5] += h5
+                w[6] += h6
+                w[7] += h7
+                w[8] += h8
+        for k in range(N):  # the upper triangles of the diagonal blocks
+            Wb[k, 1] = Wb[k, 3]
+            Wb[k, 2] = Wb[k, 6]
+            Wb[k, 5] = Wb[k, 7]
+        for k in range(num_slots):
+            for p in range(3):
+                for q in range(3):
+                    W[k, p, q, b] = Wb[k, 3 * p + q]
+        for k in range(N):
+            for q in range(3):
+                g[b, order[k], q] = gs[k, q]
+    return W, g

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import optimistix as optx
 from jaxtyping import Array
 
+from ._edge_solve import EdgeSystem, solve_edges
 from ._sparse import BlockSparseMatrix, _solve_direct, damp, matvec, solve_pcg
 
 _SUCCESS = int(optx.RESULTS.successful._value)
@@ -104,7 +105,7 @@ class LoopState(eqx.Module):
 
 def gauss_newton_loop(
     cost: Callable[[Array], Array],
-    linearise: Callable[[Array], tuple[BlockSparseMatrix, Array]],
+    linearise: Callable[[Array], tuple[BlockSparseMatrix, Array] | EdgeSystem],
     retract: Callable[[Array, Array], Array],
     x0: Array,
     max_steps: Array,
@@ -120,7 +121,9 @@ def gauss_newton_loop(
 ) -> LoopState:
     """Minimise ``cost`` from ``x0``: each step solves ``(H + λI) δ = −g`` (``λ = 0`` for
     ``solver="gn"``) with ``H, g = linearise(x)`` by :func:`solve_direct` or :func:`solve_pcg`,
-    and tries ``retract(x, δ)``.
+    and tries ``retract(x, δ)``. For direct solves ``linearise`` may instead return an
+    :class:`EdgeSystem` (the edges' residuals and Jacobian blocks), which the host assembles
+    and solves in one callback (:func:`solve_edges`).
 
     LM (gtsam's ``LevenbergMarquardtParams`` defaults): accept when the cost decreases and
     ``ΔF / ΔF_lin > 1e-3`` (or the linear model predicts no decrease), ``λ/10`` on acceptance,
@@ -141,27 +144,32 @@ def gauss_newton_loop(
         return sol.x, jnp.all(jnp.isfinite(sol.x))
 
     def body(s: LoopState) -> LoopState:
-        H, g = linearise(s.x)
-        A = damp(H, s.lam, mode="identity") if solver == "lm" else H
+        lin = linearise(s.x)
+        lam_used = s.lam if solver == "lm" else c(0.0)
         # Under vmap the loop runs until every member has stopped, and the stopped members'
         # results are discarded: the host skips their factorisations, and PCG gets a zero
         # right-hand side (it stops at once).
         stopped = s.done | (s.num_steps >= max_steps)
-        delta, ok = linear_solve(A, jnp.where(stopped, c(0.0), -g), stopped)
+        # The decrease of the undamped linear model is -(gᵀδ + ½ δᵀHδ). A direct solve
+        # satisfies (H + λI) δ = -g to rounding, so δᵀHδ = -gᵀδ - λ‖δ‖² and the decrease is
+        # ½(-gᵀδ + λ‖δ‖²): a sum of two terms non-negative in exact arithmetic (SPD H + λI),
+        # without a product with H.
+        if isinstance(lin, EdgeSystem):  # H and g summed on the host (direct solves only)
+            delta, gd, ok = solve_edges(lin, lam_used, stopped)
+            pred = 0.5 * (lam_used * jnp.sum(delta * delta) - gd)
+        else:
+            H, g = lin
+            A = damp(H, s.lam, mode="identity") if solver == "lm" else H
+            delta, ok = linear_solve(A, jnp.where(stopped, c(0.0), -g), stopped)
+            gd = jnp.sum(g * delta)
+            if linear == "direct":
+                pred = 0.5 * (lam_used * jnp.sum(delta * delta) - gd)
+            else:  # an inexact CG step: the model evaluated
+                pred = -(gd + 0.5 * jnp.sum(delta * matvec(H, delta)))
         new = retract(s.x, delta)
         new_cost = cost(new)
         ok = ok & jnp.isfinite(new_cost)
         actual = s.cost - new_cost
-        # decrease of the undamped linear model: -(gᵀδ + ½ δᵀHδ). A direct solve satisfies
-        # (H + λI) δ = -g to rounding, so δᵀHδ = -gᵀδ - λ‖δ‖² and the decrease is
-        # ½(-gᵀδ + λ‖δ‖²): a sum of two terms non-negative in exact arithmetic (SPD H + λI),
-        # without a product with H.
-        gd = jnp.sum(g * delta)
-        if linear == "direct":
-            lam_used = s.lam if solver == "lm" else c(0.0)
-            pred = 0.5 * (lam_used * jnp.sum(delta * delta) - gd)
-        else:  # an inexact CG step: the model evaluated
-            pred = -(gd + 0.5 * jnp.sum(delta * matvec(H, delta)))
         tol = jnp.maximum(atol, rtol * s.cost)
         negligible = ok & (jnp.abs(actual) <= tol) & (pred <= tol)
         rho = actual / jnp.where(pred > 0, pred, c(1.0))

@@ -12,6 +12,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import geometry
+from ._edge_solve import EdgeSystem
 from ._graph import PoseGraph
 from ._lm import (  # noqa: F401  (SolveProgress and print_progress: re-exported here)
     _LAMBDA_UPPER,
@@ -83,10 +84,16 @@ def _solve_impl(
         xi, xj = poses[graph.i], poses[graph.j]
         r = _edge_residuals(xi, xj, graph.z, graph.sqrt_info)
         J_i, J_j = _edge_jacobians(xi, xj, graph.z, graph.sqrt_info)
-        if robust is not None:  # masked edges are dropped by normal_equations anyway
+        if robust is not None:  # masked edges are dropped by the assembly anyway
             r, J_i, J_j = robust.whiten(r, J_i, J_j)
+        rp, Jp = prior_residual(poses[0]), jax.jacfwd(prior_residual)(poses[0])
+        if linear == "direct":  # the host sums the edges' blocks as it factorises
+            return EdgeSystem(
+                r=r, J_i=J_i, J_j=J_j, mask=graph.mask, add_H=(Jp.T @ Jp)[None],
+                add_g=(Jp.T @ rp)[None], fixed=pad, pattern=pattern, add_idx=(0,),
+            )  # fmt: skip
         H, g = normal_equations(pattern, r, J_i, J_j, graph.mask)
-        H, g = add_prior(H, g, 0, prior_residual(poses[0]), jax.jacfwd(prior_residual)(poses[0]))
+        H, g = add_prior(H, g, 0, rp, Jp)
         # pad poses: identity block, zero gradient, so their step is exactly zero
         H = eqx.tree_at(
             lambda m: m.diag, H, H.diag + jnp.where(pad[:, None, None], eye[None], c(0.0))
@@ -161,10 +168,13 @@ def solve_sparse(
     the prior. Pad poses (``pose_mask = False``) stay at ``poses0``.
 
     Each step linearises every edge at once (``vmap`` of ``jax.jacfwd`` of the one-edge
-    whitened residual w.r.t. ``(x_i, x_j)``), assembles ``H = JᵀJ``, ``g = Jᵀr`` block-sparsely
-    with :func:`sparse.normal_equations` on ``pattern`` (built once), and solves
-    ``(H + λI) δ = -g`` (``λ = 0`` for GN) with :func:`sparse.solve_direct` (a host sparse
-    Cholesky or LU) or :func:`sparse.solve_pcg` (block-Jacobi CG in JAX). Update: additive in
+    whitened residual w.r.t. ``(x_i, x_j)``), assembles ``H = JᵀJ``, ``g = Jᵀr`` on
+    ``pattern`` (built once) and solves ``(H + λI) δ = -g`` (``λ = 0`` for GN).
+    ``linear="direct"``: the edges' residuals and Jacobian blocks go to the host, which sums
+    ``JᵀJ`` and ``Jᵀr`` as it builds the factorisation of :func:`sparse.solve_direct` (a sparse
+    Cholesky or LU; with numba straight into the block Cholesky's storage; the same sums as
+    :func:`sparse.normal_equations`). ``linear="pcg"``: :func:`sparse.normal_equations` in JAX
+    and :func:`sparse.solve_pcg` (block-Jacobi CG). Update: additive in
     ``(x, y, θ)`` with θ wrapped, as :func:`graph.solve` (it has the same minimisers as gtsam's
     SE(2) retraction and keeps the Jacobian a plain ``jacfwd`` in the pose coordinates, so this
     solver and the dense one share one parametrisation; iteration counts can differ from
