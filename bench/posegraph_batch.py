@@ -13,8 +13,8 @@ batch on the pattern's shared symbolic analysis (see ``graph.sparse.solve_direct
 with numba when it is installed (the ``fast`` extra), else NumPy; both are timed (the host
 switches on ``JAXSLAM_BLOCK_CHOLESKY`` at every call, so one compiled solve serves both).
 ``--repeats`` rounds, each gtsam then jaxslam with either host backend; the least time of each
-(medians kept too). ``host_block_cholesky_s``: the time spent in the host's batched
-factorisations and solves during the least-time call. Compile: the first call minus the least.
+(medians kept too). ``host_s``: the time spent in the host callbacks (assembly from the edges,
+factorisations, solves) during the least-time call. Compile: the first call minus the least.
 Accuracy: each copy's final F vs gtsam's on the same copy.
 
 Run: ``python -m bench.posegraph_batch [--graphs FR079_P_toro.g2o,CSAIL_P_toro.g2o] [--batch 64]``.
@@ -121,7 +121,7 @@ def main(argv=None):
 
     from bench._common import write_result
     from jaxslam import geometry, graph, io
-    from jaxslam.graph import _block_kernels
+    from jaxslam.graph import _block_kernels, _edge_solve
 
     env_saved = os.environ.get("JAXSLAM_BLOCK_CHOLESKY", "")
 
@@ -164,18 +164,18 @@ def main(argv=None):
         F_js = np.asarray(sol.final_error)
         rel = np.abs(F_js - F_gt) / F_gt
 
-        # the host's batched block Cholesky, timed inside the callback (bench instrumentation)
-        sym = pattern.block_cholesky()
+        # the host's part of each step (assembly from the edges, factorisations, solves),
+        # timed inside the callback (bench instrumentation)
         host_s = [0.0]
-        inner = sym.solve_batch
+        inner = _edge_solve._host_solve
 
-        def timed_solve_batch(*a):
+        def timed_host_solve(*a, **k):
             t = time.perf_counter()
-            out = inner(*a)
+            out = inner(*a, **k)
             host_s[0] += time.perf_counter() - t
             return out
 
-        sym.solve_batch = timed_solve_batch
+        _edge_solve._host_solve = timed_host_solve
         backends = ["compiled", "numpy"] if _block_kernels.available() else ["numpy"]
         wall = {k: [] for k in ["gtsam", *backends]}
         cpu = {k: [] for k in ["gtsam", *backends]}  # CPU seconds of all the process's threads
@@ -196,14 +196,14 @@ def main(argv=None):
                 host[k].append(host_s[0])
         steal = _steal_fraction(stat0, _cpu_stat())
         os.environ["JAXSLAM_BLOCK_CHOLESKY"] = env_saved
-        del sym.solve_batch
+        _edge_solve._host_solve = inner
         t_gt = min(wall["gtsam"])
         js = {
             k: {
                 "steady_s": min(wall[k]),
                 "median_s": statistics.median(wall[k]),
                 "cpu_s": min(cpu[k]),
-                "host_block_cholesky_s": host[k][int(np.argmin(wall[k]))],
+                "host_s": host[k][int(np.argmin(wall[k]))],
             }
             for k in backends
         }
@@ -213,7 +213,7 @@ def main(argv=None):
             "num_poses": G.num_poses,
             "num_edges": G.num_edges,
             "batch": B,
-            "block_cholesky_levels": sym.num_levels,
+            "block_cholesky_levels": pattern.block_cholesky().num_levels,
             "gtsam": {
                 "steady_s": t_gt,
                 "median_s": statistics.median(wall["gtsam"]),
@@ -241,7 +241,7 @@ def main(argv=None):
         }
         out[name] = rec
         per = ", ".join(
-            f"{k} {1e3 * v['steady_s']:.0f} ms (host {1e3 * v['host_block_cholesky_s']:.0f} ms, "
+            f"{k} {1e3 * v['steady_s']:.0f} ms (host {1e3 * v['host_s']:.0f} ms, "
             f"{t_gt / v['steady_s']:.1f}x)"
             for k, v in js.items()
         )

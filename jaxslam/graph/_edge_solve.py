@@ -148,14 +148,17 @@ def assemble_numpy(pattern, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam):
     the numba kernels' assembly, and the host path without them)."""
     N, P = pattern.num_poses, pattern.num_pairs
     m = np.asarray(mask, bool)
-    r = np.where(m[..., None], r, 0.0)
-    Ji = np.where(m[..., None, None], Ji, 0.0)
-    Jj = np.where(m[..., None, None], Jj, 0.0)
+    if not m.all():  # masked edges add nothing, whatever their values
+        r = np.where(m[..., None], r, 0.0)
+        Ji = np.where(m[..., None, None], Ji, 0.0)
+        Jj = np.where(m[..., None, None], Jj, 0.0)
     ei, ej = np.asarray(pattern.edge_i, np.int64), np.asarray(pattern.edge_j, np.int64)
     same = (ei == ej)[None, :, None, None]
-    Ji, Jj = np.where(same, Ji + Jj, Ji), np.where(same, 0.0, Jj)
-    JtJ = lambda A, C: np.einsum("beki,bekj->beij", A, C)
-    Jtr = lambda A: np.einsum("beki,bek->bei", A, r)
+    if same.any():  # i == j edges: one diagonal block of J_i + J_j
+        Ji, Jj = np.where(same, Ji + Jj, Ji), np.where(same, 0.0, Jj)
+    # matmul, not einsum: 4x faster on (64, 1217, 3, 3) stacks
+    JtJ = lambda A, C: np.matmul(np.swapaxes(A, -1, -2), C)
+    Jtr = lambda A: np.matmul(np.swapaxes(A, -1, -2), r[..., None])[..., 0]
     ids = np.concatenate([ei, ej])
     diag = _segment_sum(np.concatenate([JtJ(Ji, Ji), JtJ(Jj, Jj)], 1), ids, N)
     g = _segment_sum(np.concatenate([Jtr(Ji), Jtr(Jj)], 1), ids, N)
