@@ -1,11 +1,11 @@
 """The sparse loops' direct step assembled on the host from the edges (``_edge_solve``).
 
-``solve_edges`` sums ``H = Σ JᵀJ``, ``g = Σ Jᵀr`` inside the host callback (numba kernels into
-the block Cholesky's storage, or NumPy) and solves ``(H + λI) δ = −g``. Oracles: the JAX
-assembly (``sparse.normal_equations`` + ``add_prior``, whose own tests compare it with dense
-``JᵀJ``) turned dense and solved by ``numpy.linalg.solve``, for every host route: the batch
-(numba, numba in chunks of one member, NumPy) and the single system (each
-``JAXSLAM_HOST_SOLVER``).
+``solve_edges`` sums ``H = Σ JᵀJ``, ``g = Σ Jᵀr`` inside the host callback (a numba kernel,
+into the block Cholesky's storage) and solves ``(H + λI) δ = −g``. Oracles: the JAX assembly
+(``sparse.normal_equations`` + ``add_prior``, whose own tests compare it with dense ``JᵀJ``)
+turned dense and solved by ``numpy.linalg.solve``, for every host route: the batch (numba,
+numba in chunks of one member, the NumPy block Cholesky) and the single system (each
+``JAXSLAM_HOST_SOLVER``); and the solver's JAX assembly where numba is missing.
 """
 
 import equinox as eqx
@@ -14,15 +14,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxslam.graph import _block_kernels, sparse
-from jaxslam.graph._edge_solve import EdgeSystem, assemble_numpy, solve_edges
+from jaxslam import graph
+from jaxslam.graph import _block_kernels, _sparse_solve, sparse
+from jaxslam.graph._edge_solve import EdgeSystem, solve_edges
+
+pytestmark = pytest.mark.skipif(
+    not _block_kernels.importable(), reason="the assembly from edges needs numba (the fast extra)"
+)
 
 # a chain, a loop, a repeated pair (2-6 twice, once flipped), i > j edges and a self edge (4, 4)
 _I = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 2, 6, 5, 4, 3])
 _J = np.array([1, 2, 3, 4, 5, 6, 7, 8, 0, 6, 2, 1, 4, 7])
 _N = 9
 _PATTERN = sparse.BlockPattern(_I, _J, _N)
-_HAS_NUMBA = _block_kernels._kernels() is not None
 
 
 def _systems(B, seed=0):
@@ -80,12 +84,12 @@ _batched = jax.jit(jax.vmap(_single.__wrapped__))
 
 def _routes():
     """(name, env, chunk bytes) of the batch routes available here."""
-    out = [("numpy", {"JAXSLAM_BLOCK_CHOLESKY": "numpy"}, None)]
-    if _HAS_NUMBA:
-        slots = _PATTERN.block_cholesky().num_slots
-        out += [("numba", {"JAXSLAM_BLOCK_CHOLESKY": ""}, None)]
-        out += [("numba chunks of one", {"JAXSLAM_BLOCK_CHOLESKY": ""}, 72 * slots)]
-    return out
+    slots = _PATTERN.block_cholesky().num_slots
+    return [
+        ("numpy block Cholesky", {"JAXSLAM_BLOCK_CHOLESKY": "numpy"}, None),
+        ("numba", {"JAXSLAM_BLOCK_CHOLESKY": ""}, None),
+        ("numba chunks of one", {"JAXSLAM_BLOCK_CHOLESKY": ""}, 72 * slots),
+    ]
 
 
 def test_batched_edge_solves_equal_the_dense_oracle_on_every_host_route(monkeypatch):
@@ -113,8 +117,6 @@ def test_batched_edge_solves_equal_the_dense_oracle_on_every_host_route(monkeypa
 
 @pytest.mark.parametrize("backend", ["block", "cholespy", "superlu"])
 def test_single_edge_solve_equals_the_dense_oracle_for_each_host_solver(monkeypatch, backend):
-    if backend == "block" and not _HAS_NUMBA:
-        pytest.skip("the block backend needs numba (the fast extra)")
     if backend == "cholespy":
         pytest.importorskip("cholespy")
     monkeypatch.setenv("JAXSLAM_HOST_SOLVER", backend)
@@ -150,9 +152,10 @@ def test_a_failed_member_fails_alone_on_every_host_route(monkeypatch):
         assert np.isfinite(np.asarray(x)).all(), name
 
 
-def test_shared_operands_are_broadcast_and_the_numpy_assembly_matches_jax(monkeypatch):
+def test_shared_operands_are_broadcast_and_the_unpacked_assembly_matches_jax():
     """Unbatched operands under ``vmap`` (one mask and prior for all members) reach the host as
-    size-one axes and are broadcast; the NumPy assembly equals the JAX one block for block."""
+    size-one axes and are broadcast; the kernel's assembly, unpacked into the pattern's layout
+    (the route to the other backends), equals the JAX one block for block."""
     B = 3
     r, Ji, Jj, mask, add_H, add_g, fixed, lam = _systems(B, seed=3)
     r, Ji = np.nan_to_num(r), np.nan_to_num(Ji)  # member 1's masked edge, shared mask[2] below
@@ -168,8 +171,9 @@ def test_shared_operands_are_broadcast_and_the_numpy_assembly_matches_jax(monkey
         ops = (r[b], Ji[b], Jj[b], mask[2], add_H[0], add_g[0], fixed[2], lam[b])
         want_x, _ = _oracle(*(jnp.asarray(a) for a in ops))
         np.testing.assert_allclose(np.asarray(x[b]), want_x, rtol=1e-9, atol=1e-12)
-    add_idx = np.array([0])
-    diag, off, g = assemble_numpy(_PATTERN, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam)
+    sched = _block_kernels.Schedule(_PATTERN.block_cholesky())
+    W, g = sched.assemble(r, Ji, Jj, mask, np.array([0]), add_H, add_g, fixed, lam)
+    diag, off = sched.unpack(W)
     for b in range(B):
         H, gj = sparse.normal_equations(_PATTERN, r[b], Ji[b], Jj[b], mask[b])
         H = sparse.damp(H, lam[b], mode="identity")
@@ -180,3 +184,31 @@ def test_shared_operands_are_broadcast_and_the_numpy_assembly_matches_jax(monkey
         np.testing.assert_allclose(diag[b], d, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(off[b], np.asarray(H.off), rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(g[b], gj, rtol=1e-12, atol=1e-12)
+
+
+def test_the_solver_assembles_in_jax_without_numba(monkeypatch):
+    """Without numba the sparse LM assembles the normal equations in JAX (the path before the
+    host assembly); both reach the same steps and F, single and batched."""
+    from test_graph_implicit import _loop_graph
+
+    G, poses0 = graph.from_io(_loop_graph())
+    pattern = sparse.BlockPattern(np.asarray(G.i), np.asarray(G.j), G.num_poses)
+    opts = dict(solver="lm", linear="direct", pcg_rtol=None, pcg_max_steps=10)
+
+    def solve(g, p):
+        s = (jnp.asarray(a, p.dtype) for a in (1e-5, 1e-5, graph.PRIOR_SIGMAS, 1e-5))
+        return _sparse_solve._solve_impl(pattern, g, p, jnp.asarray(100, jnp.int32), *s, **opts)
+
+    starts = jnp.stack([poses0, poses0 + 0.02])
+    graphs = jax.tree.map(lambda a: jnp.stack([a, a]), G)
+    # fresh jits: traced again under the monkeypatch
+    runs = {}
+    for numba in (True, False):
+        if not numba:
+            monkeypatch.setattr(_block_kernels, "importable", lambda: False)
+        runs[numba] = (jax.jit(solve)(G, poses0), jax.jit(jax.vmap(solve))(graphs, starts))
+    for a, b in zip(runs[True], runs[False]):
+        assert np.asarray(a.converged).all() and np.asarray(b.converged).all()
+        np.testing.assert_array_equal(np.asarray(a.num_steps), np.asarray(b.num_steps))
+        np.testing.assert_allclose(np.asarray(a.final_error), np.asarray(b.final_error), rtol=1e-12)
+        np.testing.assert_allclose(np.asarray(a.poses), np.asarray(b.poses), atol=1e-10)

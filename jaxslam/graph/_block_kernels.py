@@ -37,6 +37,12 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+def importable() -> bool:
+    """Whether ``numba`` (the ``fast`` extra) is installed, whatever ``JAXSLAM_BLOCK_CHOLESKY``
+    says (the assembly from edges, :meth:`Schedule.assemble`, needs it)."""
+    return _kernels() is not None
+
+
 def available() -> bool:
     """Whether the numba kernels are used (``numba`` importable and not disabled by
     ``JAXSLAM_BLOCK_CHOLESKY=numpy``)."""
@@ -154,51 +160,58 @@ class Schedule:
                 outs = list(ex.map(lambda lh: run(*lh), spans))
         return tuple(np.concatenate(z) for z in zip(*outs))
 
-    def solve_edges_batch(self, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam):
-        """Assemble and solve ``B`` systems from their edges: ``(H + λI) x = −g`` with ``H =
-        Σ JᵀJ`` and ``g = Σ Jᵀr`` over the edges with ``mask``, plus ``add_H``/``add_g`` at the
-        poses ``add_idx`` (distinct) and an identity block with a zero gradient at the poses
-        with ``fixed``. Inputs with a leading batch axis: ``r (B, E, 3)``, ``Ji``/``Jj (B, E, 3,
-        3)``, ``mask (B, E)``, ``add_H (B, K, 3, 3)``, ``add_g (B, K, 3)``, ``fixed (B, N)``,
-        ``lam (B,)``. Returns ``(x (B, N, 3), gᵀx (B,), ok (B,))``: ``ok`` where the assembled
-        system was finite and every pivot positive (no backward-error test: the loops' setting,
-        see ``_sparse._solve_direct``), ``x = 0`` and ``gᵀx = 0`` elsewhere. Chunked and
-        threaded as :meth:`solve_batch`; a batch of one uses the single-system kernels."""
-        args = [np.ascontiguousarray(a, dt) for a, dt in (
-            (r, np.float64), (Ji, np.float64), (Jj, np.float64), (mask, np.bool_),
-            (add_H, np.float64), (add_g, np.float64), (fixed, np.bool_), (lam, np.float64),
-        )]  # fmt: skip
-        idx = np.asarray(add_idx, np.int64)
-        run = lambda lo, hi: self._edges_part(*(a[lo:hi] for a in args), idx)
-        return self._chunked(args[0].shape[0], run)
-
-    def _edges_part(self, r, Ji, Jj, mask, add_H, add_g, fixed, lam, add_idx):
-        k, N = _kernels(), self.num_poses
+    def assemble(self, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam):
+        """``B`` systems from their edges, in the factor storage: ``(W (num_slots, 3, 3, B), g
+        (B, N, 3))`` of ``H + λI`` and ``g``, where ``H = Σ JᵀJ`` and ``g = Σ Jᵀr`` over the
+        edges with ``mask`` (the sums of ``_sparse.normal_equations``), plus ``add_H``/
+        ``add_g`` at the poses ``add_idx`` (distinct) and an identity block with a zero
+        gradient at the poses with ``fixed``. Inputs with a leading batch axis: ``r (B, E,
+        3)``, ``Ji``/``Jj (B, E, 3, 3)``, ``mask (B, E)``, ``add_H (B, K, 3, 3)``, ``add_g (B,
+        K, 3)``, ``fixed (B, N)``, ``lam (B,)``."""
+        f64 = lambda a: np.ascontiguousarray(a, np.float64)
+        mask, fixed = np.ascontiguousarray(mask, np.bool_), np.asarray(fixed, np.bool_)
         geo = (self.order, self.esi, self.esj, self.esp, self.etr, self.esame)
+        W, g = _kernels()["assemble"](f64(r), f64(Ji), f64(Jj), mask, *geo, self.num_slots)
+        add_idx, d = np.asarray(add_idx, np.int64), np.arange(3)
+        W[self.inv[add_idx]] += np.moveaxis(np.asarray(add_H, np.float64), 0, -1)
+        g[:, add_idx] += add_g
+        F = fixed[:, self.order].T.astype(np.float64)  # (N, B) in slot order
+        W[: self.num_poses, d, d, :] += (F + np.asarray(lam, np.float64)[None, :])[:, None, :]
+        g[fixed] = 0.0
+        return W, g
+
+    def unpack(self, W):
+        """``(diag (B, N, 3, 3), off (B, P, 3, 3))`` in the pattern's layout from the storage
+        ``W`` of :meth:`assemble` (before :func:`factor`)."""
+        diag = np.moveaxis(W[self.inv], -1, 0)
+        off = np.moveaxis(W[self.pair_slot], -1, 0)
+        off = np.where(self.pair_flip[None, :, None, None], np.swapaxes(off, -1, -2), off)
+        return np.ascontiguousarray(diag), np.ascontiguousarray(off)
+
+    def solve_edges_batch(self, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam):
+        """Assemble (:meth:`assemble`) and solve ``(H + λI) x = −g`` for ``B`` systems; ``(x
+        (B, N, 3), gᵀx (B,), ok (B,))``: ``ok`` where the assembled system was finite and every
+        pivot positive (no backward-error test: the loops' setting, see
+        ``_sparse._solve_direct``), ``x = 0`` and ``gᵀx = 0`` elsewhere. Chunked and threaded
+        as :meth:`solve_batch`; a part of one member uses the single-system kernels."""
+        args = (r, Ji, Jj, mask, add_H, add_g, fixed, lam)
+        run = lambda lo, hi: self.solve_edges_part(add_idx, *(a[lo:hi] for a in args))
+        return self._chunked(np.shape(r)[0], run)
+
+    def solve_edges_part(self, add_idx, r, Ji, Jj, mask, add_H, add_g, fixed, lam):
+        """:meth:`solve_edges_batch` of a batch in one piece, on the calling thread."""
+        k = _kernels()
+        W, g = self.assemble(r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam)
         sched = (self.cols, self.lptr, self.offs, self.orow, self.ocol, self.optr)
         upd = (self.ua, self.ub, self.ut, self.uptr)
-        slots, d = self.inv[add_idx], np.arange(3)
-        if r.shape[0] == 1:  # one member: the single-system kernels
-            W, g = k["assemble"](r, Ji, Jj, mask, *geo, self.num_slots)
-            W, g = W.reshape(-1, 9), g[0]  # a batch of one: the single-system storage
-            W[slots] += add_H[0].reshape(-1, 9)
-            g[add_idx] += add_g[0]
-            W[:N, 4 * d] += (fixed[0][self.order].astype(np.float64) + lam[0])[:, None]
-            g[fixed[0]] = 0.0
-            ok = bool(np.all(np.isfinite(W)) and np.all(np.isfinite(g)))
-            ok = ok and bool(k["factor1"](W, *sched, *upd))
-            x = k["solve1"](W, -g, self.order, *sched) if ok else np.zeros_like(g)
-            ok = ok and bool(np.all(np.isfinite(x)))
-            x = x if ok else np.zeros_like(x)
-            return x[None], np.array([np.sum(g * x) if ok else 0.0]), np.array([ok])
-        W, g = k["assemble"](r, Ji, Jj, mask, *geo, self.num_slots)
-        W[slots] += np.moveaxis(add_H, 0, -1)
-        g[:, add_idx] += add_g
-        W[:N, d, d, :] += (fixed[:, self.order].T.astype(np.float64) + lam[None, :])[:, None, :]
-        g[fixed] = 0.0
         ok = np.all(np.isfinite(W), axis=(0, 1, 2)) & np.all(np.isfinite(g), axis=(1, 2))
-        ok &= k["factor"](W, *sched, *upd)
-        x = k["solve"](W, -g, self.order, *sched)
+        if g.shape[0] == 1:  # one member: the single-system kernels on (num_slots, 9) storage
+            W1 = W.reshape(-1, 9)
+            ok[0] = ok[0] and bool(k["factor1"](W1, *sched, *upd))
+            x = k["solve1"](W1, -g[0], self.order, *sched)[None] if ok[0] else np.zeros_like(g)
+        else:
+            ok &= k["factor"](W, *sched, *upd)
+            x = k["solve"](W, -g, self.order, *sched)
         ok &= np.all(np.isfinite(x), axis=(1, 2))
         x = np.where(ok[:, None, None], x, 0.0)
         gd = np.sum(np.where(ok[:, None, None], g, 0.0) * x, axis=(1, 2))  # g may be NaN

@@ -1,17 +1,18 @@
-"""The sparse loops' direct step assembled on the host from the edges.
+"""The sparse loops' direct step, assembled on the host from the edges.
 
 :func:`solve_edges` solves ``(H + λI) δ = −g`` for ``H = Σ_e JᵀJ`` and ``g = Σ_e Jᵀr`` of the
-edges' whitened residuals and Jacobian blocks (plus a few extra diagonal terms: the gauge prior,
-the identity of padded poses), like :func:`._sparse.normal_equations` followed by
-:func:`._sparse._solve_direct`, except that the sums over edges run on the host, inside the
-callback that factorises: with ``numba`` (the ``fast`` extra) straight into the block Cholesky's
-factor storage. In XLA the normal equations were the largest part of a batched step after the
-Jacobians: its products and segment sums over ``(batch, edges, 3, 3)`` arrays (about a quarter of
-a 64-copy FR079 solve, 2026-12-21), where the compiled loop adds each edge's blocks in place.
+edges' whitened residuals and Jacobian blocks (plus a few diagonal terms: the gauge prior, the
+identity of padded poses), as :func:`._sparse.normal_equations` followed by
+:func:`._sparse._solve_direct` would, except that the sums over the edges run on the host,
+inside the callback that factorises: a numba kernel (the ``fast`` extra) adds each edge's blocks
+straight into the block Cholesky's factor storage. In XLA the normal equations were the largest
+part of a batched step after the Jacobians (their products and segment sums over ``(batch,
+edges, 3, 3)`` arrays; about a quarter of a 64-copy FR079 solve, 2026-12-21). The solvers use
+this path only when numba is installed; without it they assemble in JAX as before.
 
 The Jacobians still come from ``jax.jacfwd`` in the caller; this module only sums their products.
-Not differentiable (a host callback with ``stop_gradient`` inputs): the solvers that use it are
-not differentiable either (:func:`graph.solve` is).
+Not differentiable (a host callback on ``stop_gradient`` inputs), like the solvers that use it
+(:func:`graph.solve` is differentiable).
 """
 
 from __future__ import annotations
@@ -58,11 +59,13 @@ def solve_edges(
     was finite and its Cholesky completed with positive pivots (no backward-error test, as the
     loops' ``check=False`` solves; see :func:`._sparse._solve_direct`); ``δ = 0`` where not.
 
-    Host (like :func:`._sparse.solve_direct`): under ``vmap`` the whole batch in one call; with
-    the numba kernels available the batch is assembled into the block Cholesky's storage and
-    factorised there (chunked and threaded as ``_BlockCholesky.solve_batch``); a single system
-    uses the backend of ``JAXSLAM_HOST_SOLVER`` (the numba single-system kernels by default).
-    Otherwise the blocks are summed in NumPy and solved as :func:`._sparse.solve_direct` does.
+    Host (like :func:`._sparse.solve_direct`): under ``vmap`` the whole batch in one call, the
+    stopped members left out. The numba kernel assembles every system into the block
+    Cholesky's storage (:meth:`._block_kernels.Schedule.assemble`); a batch is then factorised
+    there (chunked and threaded as ``_BlockCholesky.solve_batch``), a single system with the
+    numba single-system kernels. Another backend (``JAXSLAM_BLOCK_CHOLESKY=numpy`` for a
+    batch, ``JAXSLAM_HOST_SOLVER=cholespy|superlu`` for a single system) gets the assembled
+    blocks unpacked into the pattern's layout. Needs numba (see ``_block_kernels.importable``).
     """
     pattern, N = sys.pattern, sys.pattern.num_poses
     dt = sys.r.dtype
@@ -104,71 +107,27 @@ def solve_edges(
 
 
 def _host_solve(pattern: BlockPattern, add_idx: np.ndarray, ops, *, batched: bool):
+    """The host's part: ``(x (B, N, 3), gᵀx (B,), ok (B,))`` for ``ops`` with a leading batch
+    axis (``B = 1`` when not ``batched``)."""
     from . import _block_kernels
 
-    r, Ji, Jj, mask, add_H, add_g, fixed, lam = ops
-    fast = _block_kernels.available() if batched else _host_solver() == "block"
-    if fast:
-        bc = pattern.block_cholesky()
-        with pattern._lock:
-            if bc._schedule is None:
-                bc._schedule = _block_kernels.Schedule(bc)
-        sched = bc._schedule
-        if batched:
-            return sched.solve_edges_batch(r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam)
-        f64 = lambda a: np.ascontiguousarray(a, np.float64)
-        b_ = lambda a: np.ascontiguousarray(a, np.bool_)
-        return sched._edges_part(
-            f64(r), f64(Ji), f64(Jj), b_(mask), f64(add_H), f64(add_g), b_(fixed), f64(lam), add_idx
-        )
-    diag, off, g = assemble_numpy(pattern, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam)
+    bc = pattern.block_cholesky()
+    with pattern._lock:
+        if bc._schedule is None:
+            bc._schedule = _block_kernels.Schedule(bc)
+    sched = bc._schedule
+    if batched and _block_kernels.available():
+        return sched.solve_edges_batch(*ops[:4], add_idx, *ops[4:])
+    if not batched and _host_solver() == "block":
+        return sched.solve_edges_part(add_idx, *ops)
+    # the NumPy block Cholesky (JAXSLAM_BLOCK_CHOLESKY=numpy), CHOLMOD or SuperLU: the same
+    # assembly, unpacked into the pattern's layout
+    W, g = sched.assemble(*ops[:4], add_idx, *ops[4:])
+    diag, off = sched.unpack(W)
     if batched:
-        x, _, ok = pattern.block_cholesky().solve_batch(diag, off, -g, None, False)
+        x, _, ok = bc.solve_batch(diag, off, -g, None, False)
     else:
         x, _, ok = pattern.host_direct().solve_many(diag[0], off[0], -g, None, False)
     x = np.where(ok[:, None, None], x, 0.0)
     gd = np.sum(np.where(ok[:, None, None], g, 0.0) * x, axis=(1, 2))  # g may be NaN
     return x, gd, ok
-
-
-def _segment_sum(vals: np.ndarray, ids: np.ndarray, n: int) -> np.ndarray:
-    """``out[b, s] = Σ_{e: ids[e] = s} vals[b, e]`` for ``vals (B, E, ...)``, by bincounts."""
-    B, E = vals.shape[:2]
-    tail = vals.shape[2:]
-    v = vals.reshape(B, E, -1)
-    flat = (np.arange(B)[:, None] * n + np.asarray(ids, np.int64)[None, :]).ravel()
-    cols = range(v.shape[2])
-    out = [np.bincount(flat, weights=v[:, :, q].ravel(), minlength=B * n) for q in cols]
-    return np.stack(out, -1).reshape((B, n) + tail)
-
-
-def assemble_numpy(pattern, r, Ji, Jj, mask, add_idx, add_H, add_g, fixed, lam):
-    """The NumPy assembly of a batch (leading axis ``B``) of edge systems: ``(diag (B, N, 3,
-    3), off (B, P, 3, 3), g (B, N, 3))`` of ``H + λI`` in the pattern's layout (the oracle of
-    the numba kernels' assembly, and the host path without them)."""
-    N, P = pattern.num_poses, pattern.num_pairs
-    m = np.asarray(mask, bool)
-    if not m.all():  # masked edges add nothing, whatever their values
-        r = np.where(m[..., None], r, 0.0)
-        Ji = np.where(m[..., None, None], Ji, 0.0)
-        Jj = np.where(m[..., None, None], Jj, 0.0)
-    ei, ej = np.asarray(pattern.edge_i, np.int64), np.asarray(pattern.edge_j, np.int64)
-    same = (ei == ej)[None, :, None, None]
-    if same.any():  # i == j edges: one diagonal block of J_i + J_j
-        Ji, Jj = np.where(same, Ji + Jj, Ji), np.where(same, 0.0, Jj)
-    # matmul, not einsum: 4x faster on (64, 1217, 3, 3) stacks
-    JtJ = lambda A, C: np.matmul(np.swapaxes(A, -1, -2), C)
-    Jtr = lambda A: np.matmul(np.swapaxes(A, -1, -2), r[..., None])[..., 0]
-    ids = np.concatenate([ei, ej])
-    diag = _segment_sum(np.concatenate([JtJ(Ji, Ji), JtJ(Jj, Jj)], 1), ids, N)
-    g = _segment_sum(np.concatenate([Jtr(Ji), Jtr(Jj)], 1), ids, N)
-    Hij = JtJ(Ji, Jj)
-    Hup = np.where((ei > ej)[None, :, None, None], np.swapaxes(Hij, -1, -2), Hij)
-    off = _segment_sum(Hup, np.asarray(pattern.edge_pair, np.int64), P + 1)[:, :P]
-    diag[:, add_idx] += add_H
-    g[:, add_idx] += add_g
-    fixed = np.asarray(fixed, bool)
-    d = np.arange(3)
-    diag[:, :, d, d] += fixed[..., None] + np.asarray(lam, np.float64)[:, None, None]
-    g[fixed] = 0.0
-    return diag, off, g

@@ -12,6 +12,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from .. import geometry
+from . import _block_kernels
 from ._edge_solve import EdgeSystem
 from ._graph import PoseGraph
 from ._lm import (  # noqa: F401  (SolveProgress and print_progress: re-exported here)
@@ -87,7 +88,8 @@ def _solve_impl(
         if robust is not None:  # masked edges are dropped by the assembly anyway
             r, J_i, J_j = robust.whiten(r, J_i, J_j)
         rp, Jp = prior_residual(poses[0]), jax.jacfwd(prior_residual)(poses[0])
-        if linear == "direct":  # the host sums the edges' blocks as it factorises
+        if linear == "direct" and _block_kernels.importable():
+            # numba: the host sums the edges' blocks into the factor storage (see _edge_solve)
             return EdgeSystem(
                 r=r, J_i=J_i, J_j=J_j, mask=graph.mask, add_H=(Jp.T @ Jp)[None],
                 add_g=(Jp.T @ rp)[None], fixed=pad, pattern=pattern, add_idx=(0,),
@@ -170,11 +172,12 @@ def solve_sparse(
     Each step linearises every edge at once (``vmap`` of ``jax.jacfwd`` of the one-edge
     whitened residual w.r.t. ``(x_i, x_j)``), assembles ``H = JᵀJ``, ``g = Jᵀr`` on
     ``pattern`` (built once) and solves ``(H + λI) δ = -g`` (``λ = 0`` for GN).
-    ``linear="direct"``: the edges' residuals and Jacobian blocks go to the host, which sums
-    ``JᵀJ`` and ``Jᵀr`` as it builds the factorisation of :func:`sparse.solve_direct` (a sparse
-    Cholesky or LU; with numba straight into the block Cholesky's storage; the same sums as
-    :func:`sparse.normal_equations`). ``linear="pcg"``: :func:`sparse.normal_equations` in JAX
-    and :func:`sparse.solve_pcg` (block-Jacobi CG). Update: additive in
+    ``linear="direct"``: the host solve of :func:`sparse.solve_direct` (a sparse Cholesky or
+    LU); with numba installed (the ``fast`` extra) the edges' residuals and Jacobian blocks go to
+    the host, which sums ``JᵀJ`` and ``Jᵀr`` straight into the block Cholesky's storage (the
+    sums of :func:`sparse.normal_equations`, which assembles them in JAX without numba).
+    ``linear="pcg"``: :func:`sparse.normal_equations` and :func:`sparse.solve_pcg`
+    (block-Jacobi CG), all in JAX. Update: additive in
     ``(x, y, θ)`` with θ wrapped, as :func:`graph.solve` (it has the same minimisers as gtsam's
     SE(2) retraction and keeps the Jacobian a plain ``jacfwd`` in the pose coordinates, so this
     solver and the dense one share one parametrisation; iteration counts can differ from
