@@ -30,8 +30,10 @@ _PATTERN = sparse.BlockPattern(_I, _J, _N)
 
 
 def _systems(B, seed=0):
-    """B random edge systems: edge 5 masked in member 1 (with NaN values there), pose 8 fixed
-    (padding) in member 2 (its edges masked), a prior on pose 0, λ per member."""
+    """B random edge systems: edge 5 masked in member 1 (with NaN values there); in member 2
+    pose 8 fixed (padding: its edges masked) and λ = 0, so that its block factorises only with
+    the identity; in member 3 pose 7 fixed though real edges touch it (its gradient zeroed, its
+    block plus the identity); a prior on pose 0; λ per member."""
     rng = np.random.default_rng(seed)
     E = _I.size
     r = rng.normal(size=(B, E, 3))
@@ -51,6 +53,10 @@ def _systems(B, seed=0):
     add_H = np.einsum("bki,bkj->bij", Jp, Jp)[:, None]
     add_g = np.einsum("bki,bk->bi", Jp, rp)[:, None]
     lam = 10.0 ** rng.uniform(-4, 0, size=B)
+    if B > 2:
+        lam[2] = 0.0
+    if B > 3:
+        fixed[3, 7] = True
     return r, Ji, Jj, mask, add_H, add_g, fixed, lam
 
 
@@ -113,6 +119,7 @@ def test_batched_edge_solves_equal_the_dense_oracle_on_every_host_route(monkeypa
             np.testing.assert_allclose(np.asarray(x[b]), want[b][0], rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(float(gd[b]), want[b][1], rtol=1e-9)
         assert np.all(np.asarray(x[2, 8]) == 0.0), name  # the fixed pose does not move
+        assert np.asarray(x[3, 7]).any(), name  # coupled by real edges: it does
 
 
 @pytest.mark.parametrize("backend", ["block", "cholespy", "superlu"])
@@ -121,14 +128,20 @@ def test_single_edge_solve_equals_the_dense_oracle_for_each_host_solver(monkeypa
         pytest.importorskip("cholespy")
     monkeypatch.setenv("JAXSLAM_HOST_SOLVER", backend)
     monkeypatch.delenv("JAXSLAM_BLOCK_CHOLESKY", raising=False)
-    ops = [a[2] for a in _systems(3, seed=1)]  # the member with a fixed pose and masked edges
-    x, gd, ok = _single(*ops, False)
-    want_x, want_gd = _oracle(*(jnp.asarray(a) for a in ops))
-    assert bool(ok)
-    np.testing.assert_allclose(np.asarray(x), want_x, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(float(gd), want_gd, rtol=1e-9)
+    systems = _systems(4, seed=1)
+    for m in (2, 3):  # the fixed poses: padding at λ = 0, and one coupled by real edges
+        ops = [a[m] for a in systems]
+        x, gd, ok = _single(*ops, False)
+        want_x, want_gd = _oracle(*(jnp.asarray(a) for a in ops))
+        assert bool(ok)
+        np.testing.assert_allclose(np.asarray(x), want_x, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(float(gd), want_gd, rtol=1e-9)
     x, gd, ok = _single(*ops, True)  # skipped: no solve
     assert bool(ok) and float(gd) == 0.0 and not np.asarray(x).any()
+    ops[1] = ops[1].copy()
+    ops[1][3, 0, 1] = np.nan  # a NaN in a real edge: a failed solve, not a NaN step
+    x, gd, ok = _single(*ops, False)
+    assert not bool(ok) and float(gd) == 0.0 and not np.asarray(x).any()
 
 
 def test_a_failed_member_fails_alone_on_every_host_route(monkeypatch):
@@ -212,3 +225,35 @@ def test_the_solver_assembles_in_jax_without_numba(monkeypatch):
         np.testing.assert_array_equal(np.asarray(a.num_steps), np.asarray(b.num_steps))
         np.testing.assert_allclose(np.asarray(a.final_error), np.asarray(b.final_error), rtol=1e-12)
         np.testing.assert_allclose(np.asarray(a.poses), np.asarray(b.poses), atol=1e-10)
+
+
+def test_float32_operands_and_a_pattern_without_edges():
+    """float32 in, float32 out (assembled and solved in float64 on the host); a pattern with no
+    edges (the prior and a fixed pose only) solves in closed form, single and batched."""
+    ops = [a[0] for a in _systems(1, seed=4)]
+    x, gd, ok = _single(*(a.astype(np.float32) if a.dtype == np.float64 else a for a in ops), False)
+    want_x, want_gd = _oracle(*(jnp.asarray(a) for a in ops))
+    assert x.dtype == gd.dtype == jnp.float32 and bool(ok)
+    np.testing.assert_allclose(np.asarray(x), want_x, rtol=2e-3, atol=2e-3)
+
+    empty = sparse.BlockPattern(np.zeros(0, np.int64), np.zeros(0, np.int64), 2)
+    A = np.array([[4.0, 1.0, 0.0], [1.0, 3.0, 0.5], [0.0, 0.5, 2.0]])
+    b = np.array([1.0, -2.0, 0.5])
+
+    def solve(lam):
+        sys = EdgeSystem(
+            r=jnp.zeros((0, 3)), J_i=jnp.zeros((0, 3, 3)), J_j=jnp.zeros((0, 3, 3)),
+            mask=jnp.zeros((0,), bool), add_H=jnp.asarray(A)[None], add_g=jnp.asarray(b)[None],
+            fixed=jnp.array([False, True]), pattern=empty, add_idx=(0,),
+        )  # fmt: skip
+        return solve_edges(sys, lam, False)
+
+    for lam, (x, gd, ok) in [
+        (0.5, solve(0.5)),
+        *zip([0.0, 2.0], zip(*jax.vmap(solve)(jnp.array([0.0, 2.0])))),
+    ]:
+        want = -np.linalg.solve(A + lam * np.eye(3), b)
+        assert bool(ok)
+        np.testing.assert_allclose(np.asarray(x[0]), want, rtol=1e-12)
+        np.testing.assert_array_equal(np.asarray(x[1]), 0.0)
+        np.testing.assert_allclose(float(gd), b @ want, rtol=1e-12)

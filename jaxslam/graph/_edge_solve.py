@@ -56,14 +56,16 @@ def solve_edges(
     """``(δ, gᵀδ, ok)`` with ``(H + λI) δ = −g`` for the system ``sys`` (``λ = lam``, a traced
     scalar; 0 for Gauss-Newton). ``skip`` (a traced boolean) returns ``δ = 0``, ``gᵀδ = 0`` and
     ``ok`` without a factorisation (the loops' stopped members). ``ok``: the assembled system
-    was finite and its Cholesky completed with positive pivots (no backward-error test, as the
-    loops' ``check=False`` solves; see :func:`._sparse._solve_direct`); ``δ = 0`` where not.
+    was finite and the solve succeeded: for the block Cholesky (numba or NumPy) a factorisation
+    with positive pivots, without the backward-error test (as the loops' ``check=False``
+    solves; see :func:`._sparse._solve_direct`); for CHOLMOD and SuperLU their own test, as in
+    :func:`._sparse.solve_direct`. ``δ = 0`` and ``gᵀδ = 0`` where not ``ok``.
 
     Host (like :func:`._sparse.solve_direct`): under ``vmap`` the whole batch in one call, the
     stopped members left out. The numba kernel assembles every system into the block
     Cholesky's storage (:meth:`._block_kernels.Schedule.assemble`); a batch is then factorised
-    there (chunked and threaded as ``_BlockCholesky.solve_batch``), a single system with the
-    numba single-system kernels. Another backend (``JAXSLAM_BLOCK_CHOLESKY=numpy`` for a
+    there (chunked and threaded as ``_BlockCholesky.solve_batch``; a batch of one too), a
+    single system with the numba single-system kernels. Another backend (``JAXSLAM_BLOCK_CHOLESKY=numpy`` for a
     batch, ``JAXSLAM_HOST_SOLVER=cholespy|superlu`` for a single system) gets the assembled
     blocks unpacked into the pattern's layout. Needs numba (see ``_block_kernels.importable``).
     """

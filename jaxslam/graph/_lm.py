@@ -155,6 +155,8 @@ def gauss_newton_loop(
         # ½(-gᵀδ + λ‖δ‖²): a sum of two terms non-negative in exact arithmetic (SPD H + λI),
         # without a product with H.
         if isinstance(lin, EdgeSystem):  # H and g summed on the host (direct solves only)
+            if linear != "direct":
+                raise ValueError(f"an EdgeSystem is solved directly, not with linear={linear!r}")
             delta, gd, ok = solve_edges(lin, lam_used, stopped)
             pred = 0.5 * (lam_used * jnp.sum(delta * delta) - gd)
         else:
