@@ -65,9 +65,10 @@ def solve_edges(
     stopped members left out. The numba kernel assembles every system into the block
     Cholesky's storage (:meth:`._block_kernels.Schedule.assemble`); a batch is then factorised
     there (chunked and threaded as ``_BlockCholesky.solve_batch``; a batch of one too), a
-    single system with the numba single-system kernels. Another backend (``JAXSLAM_BLOCK_CHOLESKY=numpy`` for a
-    batch, ``JAXSLAM_HOST_SOLVER=cholespy|superlu`` for a single system) gets the assembled
-    blocks unpacked into the pattern's layout. Needs numba (see ``_block_kernels.importable``).
+    single system with the numba single-system kernels. Another backend
+    (``JAXSLAM_BLOCK_CHOLESKY=numpy`` for a batch, ``JAXSLAM_HOST_SOLVER=cholespy|superlu`` for
+    a single system) gets the assembled blocks unpacked into the pattern's layout. Needs numba
+    (see ``_block_kernels.importable``).
     """
     pattern, N = sys.pattern, sys.pattern.num_poses
     dt = sys.r.dtype

@@ -45,6 +45,7 @@ from ._sparse import (
     add_prior,
     normal_equations,
 )
+from ._sparse_solve import _edge_residual as _between_residual  # the pose solver's, shared
 
 
 class LandmarkSolution(eqx.Module):
@@ -93,10 +94,6 @@ def landmark_pattern(graph: LandmarkGraph) -> BlockPattern:
 def _plus(x, d):
     """gtsam's ``Pose2`` retraction ``x ⊕ δ = x ∘ Expmap(δ)`` (``δ`` in the body frame)."""
     return geometry.compose(x, geometry.exp(d))
-
-
-def _between_residual(x_i, x_j, z, L):
-    return L @ geometry.log(geometry.between(z, geometry.between(x_i, x_j)))
 
 
 def _sighting_residual3(x, l3, z, L):

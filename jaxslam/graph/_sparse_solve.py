@@ -35,7 +35,12 @@ from ._sparse import (
 
 def _edge_residual(x_i, x_j, z, L):
     """One edge's whitened residual ``L · Logmap(between(z, between(x_i, x_j)))`` (gtsam)."""
-    return L @ geometry.log(geometry.between(z, geometry.between(x_i, x_j)))
+    e = geometry.log(geometry.between(z, geometry.between(x_i, x_j)))
+    # L @ e by columns: elementwise, so XLA fuses it into the residual and Jacobian fusions; as
+    # a dot (batched 3x3 products over the edges and the vmapped batch) it needed layout copies
+    # and took about a third of XLA's time in a 64-copy batch (FR079 and CSAIL 10-23% faster
+    # overall, 2026-12-21, one process; a sum over a broadcast product was slower)
+    return L[:, 0] * e[0] + L[:, 1] * e[1] + L[:, 2] * e[2]
 
 
 _edge_jacobians = jax.vmap(jax.jacfwd(_edge_residual, argnums=(0, 1)))
