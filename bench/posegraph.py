@@ -16,17 +16,24 @@ Host factorisation, selected with ``JAXSLAM_HOST_SOLVER`` in this one process: S
 keys) and the numba block Cholesky (``jaxslam_block`` keys), which is what ``graph.solve_sparse``
 uses by default when numba is importable.
 
-Latest (2026-12-21 01:02, the JSON; 2 cores, no other jobs, 5 interleaved rounds; ratio =
-jaxslam time / gtsam time): M3500 LM gtsam 331 ms vs block Cholesky 48 ms (0.14) / CHOLMOD 191 ms
-(0.58) / SuperLU 167 ms (0.51), GN 215 vs 49 (0.23); city10000 LM 1289 vs 402 (0.31) / 1165
-(0.90) / 1590 (1.23), GN 994 vs 298 (0.30); compile (the default backend's first call, the
-pattern's symbolic analysis included) 4.4 / 4.3 s (LM), 3.2 / 3.0 s (GN). Since 2026-12-21 the
-loop's block Cholesky solves skip the backward-error test and the predicted decrease needs no
-product with H (``graph._lm``). Four runs the day before (2026-12-20 23:17, 23:04, 22:50,
-22:26): M3500 LM 0.20 / 0.23 / 0.20 / 0.22, city10000 LM 0.33 / 0.34 / 0.24 / 0.44 with the
-block Cholesky. Every final F equals gtsam's (68.95744, 255.9937) and the iteration counts
-match; the rows differ only in the host factorisation. Before the block backend (2026-12-20
-15:43, CHOLMOD the default): M3500 LM 0.80, city10000 LM 1.07.
+Latest (2026-12-21 03:55, the JSON; 2 cores, 5 interleaved rounds; ratio = jaxslam time / gtsam
+time): M3500 LM gtsam 210 ms vs block Cholesky 36 ms (0.17) / CHOLMOD 124 ms (0.59) / SuperLU 146 ms
+(0.69), GN 105 vs 24 (0.23); city10000 LM 765 vs 231 (0.30) / 697 (0.91) / 1041 (1.36), GN 622 vs
+210 (0.34); compile (the default backend's first call, the pattern's symbolic analysis included) 2.6
+/ 2.2 s (LM), 1.9 / 1.3 s (GN). Since 2026-12-21 ~03:00, with numba installed, the loop hands the
+edges' residuals and Jacobian blocks to the host callback, which sums the normal equations as it
+builds the factorisation (``graph._edge_solve``; unpacked into the pattern's layout for CHOLMOD and
+SuperLU), and the whitening ``L·e`` is written by columns. Two earlier runs that session (03:17,
+with a NumPy assembly for CHOLMOD and SuperLU, and 03:26): block Cholesky 0.23 / 0.16 (M3500) and
+0.28 / 0.29 (city10000); CHOLMOD 0.98 / 1.55 and 0.96 / 1.33, SuperLU 0.99 / 1.39 and 1.22 / 1.40
+(the host-only backends moved with the machine; in one process CHOLMOD's factorisation took about 20
+ms of M3500's 21-28 ms host step, the assembly and its unpacking 1.3 ms). Earlier that day (01:02,
+the normal equations in XLA): 0.14 / 0.31 with the block Cholesky, CHOLMOD 0.58 / 0.90, SuperLU 0.51
+/ 1.23, compile 4.4 / 4.3 s. Four runs the day before (2026-12-20 23:17, 23:04, 22:50, 22:26): M3500
+LM 0.20 / 0.23 / 0.20 / 0.22, city10000 LM 0.33 / 0.34 / 0.24 / 0.44 with the block Cholesky. Every
+final F equals gtsam's (68.95744, 255.9937) and the iteration counts match; the rows differ only in
+the host factorisation. Before the block backend (2026-12-20 15:43, CHOLMOD the default): M3500 LM
+0.80, city10000 LM 1.07.
 
 Run: ``python -m bench.posegraph [--graphs input_M3500_g2o.g2o,city10000.g2o]``. Needs
 JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph.json``.

@@ -20,39 +20,48 @@ Accuracy: each copy's final F vs gtsam's on the same copy.
 Run: ``python -m bench.posegraph_batch [--graphs FR079_P_toro.g2o,CSAIL_P_toro.g2o] [--batch 64]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph_batch.json``.
 
-Latest (2026-12-21 01:26, the JSON; 2-core CPU, no other jobs; 5 interleaved rounds), 64 copies,
-float64: FR079 gtsam 2.70 s sequential vs jaxslam 0.319 s with the numba block Cholesky (8.5x;
-host 57 ms) and 0.65 s with the NumPy one (4.2x); CSAIL 4.49 s vs 0.349 s (12.9x; host 65 ms)
-and 0.92 s (4.9x); compile 6.8 / 7.7 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8
-(FR079) and 2.7e-7 (CSAIL) relative. CPU time (all threads; ``time.process_time``): gtsam 2.70 /
-4.39 s vs 0.32 / 0.53 s (8.5x / 8.2x). The four runs before it that day, with the same code:
-00:49 7.9x / 6.6x (gtsam 2.13 / 4.00 s), 00:57 10.0x / 9.7x (1.25 / 2.93 s), 00:58 6.4x /
-9.6x (1.71 / 3.59 s), 01:01 11.1x / 13.1x (4.06 / 6.45 s; CPU time 7.8x / 11.4x). The machine's
-speed moved between (and within) runs: gtsam's time by 3.2x (FR079), ours by 2.9x (0.125-0.365
-s), not in step, so the ratio ranged 6.4-13.1x and the goal (>= 10x) is met in 5 of 10. The
-same day at 00:32, before the loop's host solves dropped their backward-error test
-(``graph._lm``; 3-8% measured in one process): 7.3x / 7.9x. The day before (2026-12-20 22:27,
-22:48, 22:56): 9.7x / 14.3x, 9.6x / 7.6x, 11.8x / 11.8x. Since 2026-12-20 16:53: the host skips the
-members that have stopped (CSAIL's copies take 4-7 steps: the loop runs 7 for the batch), and
-factorises the rest in chunks of about 4 MB of factor storage (L3-resident; FR079, 64 systems on
-2 threads: 6-9 ms against 11-12 ms). Where the time goes (FR079, 4 LM steps, 0.215 s in a
-profile): the host about 10 ms per step for the 64 systems, the rest in XLA: the edge Jacobians
-(one fusion, 6 ms per step), the normal equations' batched 3x3 products and gathers. Tried and
-not kept: other forms of the Jacobians (reverse mode, jax.linearize, an optimisation barrier on
-the primal values, a chain through between(x_i, x_j), six jvps): none faster; elementwise
-products instead of the 3x3 dots: 2x slower; compacting the batch as members stop (a custom_vmap
-rule running the loop on B, then B/2, then B/4 members): 0-16% faster but the compile doubled
-(11-15 s); the batch as a ``lax.map`` over chunks of 32, 16 or 8 members (one compiled body, each
-chunk stopping at its own slowest member): from 5% faster (CSAIL, chunks of 32) to 18% slower
-(chunks of 16; 2026-12-21, in one process); two independent halves: 6% / 16% faster (FR079 /
-CSAIL) in one run, 5% faster / 12% slower in another, with a 15-47% longer first call; a work
-queue of B/2 slots refilled as members stop, simulated on the step counts: no fewer member-steps
-for FR079, 13% fewer for CSAIL; the residuals taken from the Jacobians' ``jacfwd``
-(``has_aux``): 2-4% slower. On 2026-12-20 at 16:53: 9.1x / 8.7x (host 50 / 85 ms); with the normal
-equations assembled by ``segment_sum`` (XLA:CPU scatters; now gathers, ``_static_segment_sum``):
-2.7x / 2.6x. A JAX block Cholesky (the same level schedule, gathers and scatter-adds unrolled per
-level) was tried and was slower (0.31 s to factorise, after 15-35 s of compilation).
-"""
+Latest (2026-12-21 03:54, the JSON; 2-core CPU; 5 interleaved rounds), 64 copies, float64: FR079
+gtsam 2.16 s sequential vs jaxslam 0.181 s with the numba block Cholesky (12.0x; host 80 ms) and
+0.49 s with the NumPy one (4.4x); CSAIL 2.94 s vs 0.206 s (14.3x; host 78 ms) and 0.56 s (5.3x);
+compile 3.5 / 2.4 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8 (FR079) and 2.7e-7
+(CSAIL) relative. CPU time (all threads; ``time.process_time``): 8.5x / 9.6x (ours keeps about 1.5
+cores busy). The two runs just before it (03:52, 03:53), same code: 13.7x / 11.5x (gtsam 1.74 / 2.47
+s) and 12.9x / 13.1x (1.88 / 2.60 s): the goal (>= 10x) met in all 6 graph-runs. What changed that
+session: with numba installed the loop hands the edges' residuals and Jacobian blocks to the host
+callback, which sums the normal equations straight into the block Cholesky's storage
+(``graph._edge_solve``; FR079 / CSAIL 1.45x / 1.33x faster in one process), and the whitening
+``L·e`` is written by columns, which XLA fuses (10-23% faster in one process). Runs with the first
+of the two changes only: 03:14 12.0x / 10.5x; 03:28 and 03:29 9.7x / 7.7x and 11.3x / 9.2x, with a
+review's computations running on the same two cores. With the code before them (01:26 and earlier
+that day): 7.9x / 6.6x, 10.0x / 9.7x, 6.4x / 9.6x, 11.1x / 13.1x, 8.5x / 12.9x (met in 5 of 10; the
+machine's speed moved 3x between runs, gtsam's and ours not in step). The day before (2026-12-20
+22:27, 22:48, 22:56): 9.7x / 14.3x, 9.6x / 7.6x, 11.8x / 11.8x. Since 2026-12-20 16:53: the host
+skips the members that have stopped (CSAIL's copies take 4-7 steps: the loop runs 7 for the batch),
+and factorises the rest in chunks of about 4 MB of factor storage (L3-resident; FR079, 64 systems on
+2 threads: 6-9 ms against 11-12 ms). Where the time goes (FR079, 4 LM steps, about 0.13 s in a
+profile after both changes): the host callback about half (the assembly, factorisation and solves of
+the 64 systems on 2 threads, and the callback's own copies), the rest in XLA: the edge Jacobians
+(two fusions), the residuals, gathers and selects. Before the changes (0.215 s): the host about 10
+ms per step, the rest in XLA: the edge Jacobians (one fusion, 6 ms per step), the normal equations'
+batched 3x3 products and gathers, and the whitening dots with their layout copies. Tried that
+session and not kept: the Jacobian blocks as one (E, 3, 6) array for the host (no faster, in
+alternating processes); the residuals carried from the cost of the accepted step into the next
+linearisation (from 2% faster to 8% slower, in one process). Tried before and not kept: other forms
+of the Jacobians (reverse mode, jax.linearize, an optimisation barrier on the primal values, a chain
+through between(x_i, x_j), six jvps): none faster; sums over broadcast products instead of the
+normal equations' 3x3 dots: 2x slower (the column form that helped the whitening, above, is a sum of
+three products, not a broadcast); compacting the batch as members stop (a custom_vmap rule running
+the loop on B, then B/2, then B/4 members): 0-16% faster but the compile doubled (11-15 s); the
+batch as a ``lax.map`` over chunks of 32, 16 or 8 members (one compiled body, each chunk stopping at
+its own slowest member): from 5% faster (CSAIL, chunks of 32) to 18% slower (chunks of 16;
+2026-12-21, in one process); two independent halves: 6% / 16% faster (FR079 / CSAIL) in one run, 5%
+faster / 12% slower in another, with a 15-47% longer first call; a work queue of B/2 slots refilled
+as members stop, simulated on the step counts: no fewer member-steps for FR079, 13% fewer for CSAIL;
+the residuals taken from the Jacobians' ``jacfwd`` (``has_aux``): 2-4% slower. On 2026-12-20 at
+16:53: 9.1x / 8.7x (host 50 / 85 ms); with the normal equations assembled by ``segment_sum``
+(XLA:CPU scatters; now gathers, ``_static_segment_sum``): 2.7x / 2.6x. A JAX block Cholesky (the
+same level schedule, gathers and scatter-adds unrolled per level) was tried and was slower (0.31 s
+to factorise, after 15-35 s of compilation)."""
 
 from __future__ import annotations
 
