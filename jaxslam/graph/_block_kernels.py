@@ -12,6 +12,10 @@ Single systems (the default host factorisation of ``solve_direct`` outside ``vma
 ``_sparse._host_solver``) use kernels of their own on storage ``W (num_slots, 9)`` with the 3x3
 operations unrolled: the batch kernels with a batch of one ran 4-10x slower.
 
+:meth:`Schedule.assemble` (the ``assemble`` kernel) builds the factor storage straight from the
+edges' residuals and Jacobian blocks, summing ``JᵀJ`` and ``Jᵀr`` per edge (the sparse solvers'
+loops, through ``_edge_solve``), so that XLA need not assemble the normal equations.
+
 Kernels are compiled on first use and cached on disk (``cache=True``: numba's ``__pycache__``
 next to ``_block_kernels_numba.py``), so a fresh install pays the compilation once.
 """
