@@ -311,6 +311,21 @@ def solve1(W, rhs, order, cols, lptr, offs, orow, ocol, optr):
 
 
 @jit
+def _add_gram(w, gs, a0, a1, a2, a3, a4, a5, a6, a7, a8, r0, r1, r2):
+    """``Aᵀr`` into ``gs (3,)`` and the lower triangle of ``AᵀA`` into ``w (9,)`` (a row-major
+    3x3 block), for ``A = [[a0, a1, a2], [a3, a4, a5], [a6, a7, a8]]``."""
+    gs[0] += a0 * r0 + a3 * r1 + a6 * r2
+    gs[1] += a1 * r0 + a4 * r1 + a7 * r2
+    gs[2] += a2 * r0 + a5 * r1 + a8 * r2
+    w[0] += a0 * a0 + a3 * a3 + a6 * a6
+    w[3] += a1 * a0 + a4 * a3 + a7 * a6
+    w[4] += a1 * a1 + a4 * a4 + a7 * a7
+    w[6] += a2 * a0 + a5 * a3 + a8 * a6
+    w[7] += a2 * a1 + a5 * a4 + a8 * a7
+    w[8] += a2 * a2 + a5 * a5 + a8 * a8
+
+
+@jit
 def assemble(r, Ji, Jj, mask, order, si, sj, sp, tr, same, num_slots):
     """``W (num_slots, 3, 3, B)`` (the input of :func:`factor`: ``H = Σ JᵀJ`` over the edges
     with ``mask``, fill slots zero) and ``g (B, N, 3) = Σ Jᵀr`` in pose order, from ``r (B, E,
@@ -353,28 +368,10 @@ def assemble(r, Ji, Jj, mask, order, si, sj, sp, tr, same, num_slots):
                 a6 += c6
                 a7 += c7
                 a8 += c8
-            gs[a_s, 0] += a0 * r0 + a3 * r1 + a6 * r2
-            gs[a_s, 1] += a1 * r0 + a4 * r1 + a7 * r2
-            gs[a_s, 2] += a2 * r0 + a5 * r1 + a8 * r2
-            w = Wb[a_s]
-            w[0] += a0 * a0 + a3 * a3 + a6 * a6
-            w[3] += a1 * a0 + a4 * a3 + a7 * a6
-            w[4] += a1 * a1 + a4 * a4 + a7 * a7
-            w[6] += a2 * a0 + a5 * a3 + a8 * a6
-            w[7] += a2 * a1 + a5 * a4 + a8 * a7
-            w[8] += a2 * a2 + a5 * a5 + a8 * a8
+            _add_gram(Wb[a_s], gs[a_s], a0, a1, a2, a3, a4, a5, a6, a7, a8, r0, r1, r2)
             if same[e]:
                 continue
-            gs[c_s, 0] += c0 * r0 + c3 * r1 + c6 * r2
-            gs[c_s, 1] += c1 * r0 + c4 * r1 + c7 * r2
-            gs[c_s, 2] += c2 * r0 + c5 * r1 + c8 * r2
-            w = Wb[c_s]
-            w[0] += c0 * c0 + c3 * c3 + c6 * c6
-            w[3] += c1 * c0 + c4 * c3 + c7 * c6
-            w[4] += c1 * c1 + c4 * c4 + c7 * c7
-            w[6] += c2 * c0 + c5 * c3 + c8 * c6
-            w[7] += c2 * c1 + c5 * c4 + c8 * c7
-            w[8] += c2 * c2 + c5 * c5 + c8 * c8
+            _add_gram(Wb[c_s], gs[c_s], c0, c1, c2, c3, c4, c5, c6, c7, c8, r0, r1, r2)
             h0 = a0 * c0 + a3 * c3 + a6 * c6
             h1 = a0 * c1 + a3 * c4 + a6 * c7
             h2 = a0 * c2 + a3 * c5 + a6 * c8
@@ -384,27 +381,20 @@ def assemble(r, Ji, Jj, mask, order, si, sj, sp, tr, same, num_slots):
             h6 = a2 * c0 + a5 * c3 + a8 * c6
             h7 = a2 * c1 + a5 * c4 + a8 * c7
             h8 = a2 * c2 + a5 * c5 + a8 * c8
-            w = Wb[sp[e]]
             if tr[e]:  # the slot holds (J_iᵀJ_j)ᵀ
-                w[0] += h0
-                w[1] += h3
-                w[2] += h6
-                w[3] += h1
-                w[4] += h4
-                w[5] += h7
-                w[6] += h2
-                w[7] += h5
-                w[8] += h8
-            else:
-                w[0] += h0
-                w[1] += h1
-                w[2] += h2
-                w[3] += h3
-                w[4] += h4
-                w[5] += h5
-                w[6] += h6
-                w[7] += h7
-                w[8] += h8
+                h1, h3 = h3, h1
+                h2, h6 = h6, h2
+                h5, h7 = h7, h5
+            w = Wb[sp[e]]
+            w[0] += h0
+            w[1] += h1
+            w[2] += h2
+            w[3] += h3
+            w[4] += h4
+            w[5] += h5
+            w[6] += h6
+            w[7] += h7
+            w[8] += h8
         for k in range(N):  # the upper triangles of the diagonal blocks
             Wb[k, 1] = Wb[k, 3]
             Wb[k, 2] = Wb[k, 6]
