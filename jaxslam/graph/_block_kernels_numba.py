@@ -338,7 +338,8 @@ def assemble(r, Ji, Jj, mask, order, si, sj, sp, tr, same, num_slots):
     Each member is accumulated in buffers of its own (rows contiguous; only the lower triangle
     of a diagonal block, mirrored at the end), then copied into the batch-last storage. For one
     system, ``W.reshape(num_slots, 9)`` of a batch of one is :func:`factor1`'s storage. (A
-    helper called per edge ran 1.5-2x slower than this body written out, 2026-12-21.)"""
+    helper taking the edge's arrays ran 1.5-2x slower than the body written out;
+    :func:`_add_gram`, on nine scalars, costs nothing; 2026-12-21.)"""
     B, N = r.shape[0], order.shape[0]
     W = np.empty((num_slots, 3, 3, B))
     g = np.empty((B, N, 3))
