@@ -20,15 +20,17 @@ Accuracy: each copy's final F vs gtsam's on the same copy.
 Run: ``python -m bench.posegraph_batch [--graphs FR079_P_toro.g2o,CSAIL_P_toro.g2o] [--batch 64]``.
 Needs JAXSLAM_DATA (or --data). Writes ``bench/results/posegraph_batch.json``.
 
-Latest (2026-12-21 03:54, the JSON; 2-core CPU; 5 interleaved rounds), 64 copies, float64: FR079
-gtsam 2.16 s sequential vs jaxslam 0.181 s with the numba block Cholesky (12.0x; host 80 ms) and
-0.49 s with the NumPy one (4.4x); CSAIL 2.94 s vs 0.206 s (14.3x; host 78 ms) and 0.56 s (5.3x);
-compile 3.5 / 2.4 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8 (FR079) and 2.7e-7
-(CSAIL) relative. CPU time (all threads; ``time.process_time``): 8.5x / 9.6x (ours keeps about 1.5
-cores busy). The two runs just before it (03:52, 03:53), same code: 13.7x / 11.5x (gtsam 1.74 / 2.47
-s) and 12.9x / 13.1x (1.88 / 2.60 s): the goal (>= 10x) met in all 6 graph-runs. What changed that
-session: with numba installed the loop hands the edges' residuals and Jacobian blocks to the host
-callback, which sums the normal equations straight into the block Cholesky's storage
+Latest (2026-12-21 04:10, the JSON; 2-core CPU; 5 interleaved rounds), 64 copies, float64: FR079
+gtsam 1.44 s sequential vs jaxslam 0.159 s with the numba block Cholesky (9.1x; host 55 ms) and 0.39
+s with the NumPy one (3.7x); CSAIL 2.16 s vs 0.193 s (11.2x; host 65 ms) and 0.57 s (3.8x); compile
+3.0 / 2.2 s; 64/64 converged, per-copy F equal to gtsam's to 2.5e-8 (FR079) and 2.7e-7 (CSAIL)
+relative. CPU time (all threads; ``time.process_time``): 6.4x / 7.3x (ours keeps about 1.5 cores
+busy). The five runs before it with this code (03:52, 03:53, 03:54, 04:08, 04:09; the first three
+before the assembly kernel's last refactor, the same speed in one process): FR079 13.7x / 12.9x /
+12.0x / 12.7x / 13.1x, CSAIL 11.5x / 13.1x / 14.3x / 12.4x / 12.0x (gtsam 1.73-2.16 s and 1.96-2.94
+s): the goal (>= 10x) met in 11 of 12 graph-runs, the miss with gtsam's fastest FR079 time yet. What
+changed that session: with numba installed the loop hands the edges' residuals and Jacobian blocks
+to the host callback, which sums the normal equations straight into the block Cholesky's storage
 (``graph._edge_solve``; FR079 / CSAIL 1.45x / 1.33x faster in one process), and the whitening
 ``L·e`` is written by columns, which XLA fuses (10-23% faster in one process). Runs with the first
 of the two changes only: 03:14 12.0x / 10.5x; 03:28 and 03:29 9.7x / 7.7x and 11.3x / 9.2x, with a
