@@ -38,8 +38,8 @@ def _edge_residual(x_i, x_j, z, L):
     e = geometry.log(geometry.between(z, geometry.between(x_i, x_j)))
     # L @ e by columns: elementwise, so XLA fuses it into the residual and Jacobian fusions; as
     # a dot (batched 3x3 products over the edges and the vmapped batch) it needed layout copies
-    # and took about a third of XLA's time in a 64-copy batch (FR079 and CSAIL 10-23% faster
-    # overall, 2026-12-21, one process; a sum over a broadcast product was slower)
+    # and took more than a quarter of XLA's time in a 64-copy batch (FR079 and CSAIL 10-23%
+    # faster overall, 2026-12-21, one process; a sum over a broadcast product was slower)
     return L[:, 0] * e[0] + L[:, 1] * e[1] + L[:, 2] * e[2]
 
 
@@ -180,7 +180,8 @@ def solve_sparse(
     ``linear="direct"``: the host solve of :func:`sparse.solve_direct` (a sparse Cholesky or
     LU); with numba installed (the ``fast`` extra) the edges' residuals and Jacobian blocks go to
     the host, which sums ``JᵀJ`` and ``Jᵀr`` straight into the block Cholesky's storage (the
-    sums of :func:`sparse.normal_equations`, which assembles them in JAX without numba).
+    sums of :func:`sparse.normal_equations`, which assembles them in JAX without numba;
+    unpacked into the pattern's layout for CHOLMOD and SuperLU).
     ``linear="pcg"``: :func:`sparse.normal_equations` and :func:`sparse.solve_pcg`
     (block-Jacobi CG), all in JAX. Update: additive in
     ``(x, y, θ)`` with θ wrapped, as :func:`graph.solve` (it has the same minimisers as gtsam's
