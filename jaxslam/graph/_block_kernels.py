@@ -114,19 +114,18 @@ class Schedule:
         self.rows = np.asarray(bc.pattern.rows, np.int64)
         self.pcols = np.asarray(bc.pattern.cols, np.int64)
         self.num_slots = int(bc.num_slots)
-        # per edge, for the assembly from edges: poses, diagonal slots, pair slot and whether
+        # per edge, for the assembly from edges: i == j, diagonal slots, pair slot and whether
         # that slot holds (J_iᵀJ_j)ᵀ (the pair stores block (min, max), the slot its lower one)
         p = bc.pattern
         self.num_poses = int(p.num_poses)
         self.inv = np.asarray(bc.inv, np.int64)
-        self.ei = np.asarray(p.edge_i, np.int64)
-        self.ej = np.asarray(p.edge_j, np.int64)
-        self.esame = self.ei == self.ej
+        ei, ej = np.asarray(p.edge_i, np.int64), np.asarray(p.edge_j, np.int64)
+        self.esame = ei == ej
         pslot = np.concatenate([self.pair_slot, np.zeros(1, np.int64)])  # i == j: no pair
         pflip = np.concatenate([self.pair_flip, np.zeros(1, np.bool_)])
         ep = np.asarray(p.edge_pair, np.int64)
-        self.esi, self.esj, self.esp = self.inv[self.ei], self.inv[self.ej], pslot[ep]
-        self.etr = (self.ei > self.ej) != pflip[ep]
+        self.esi, self.esj, self.esp = self.inv[ei], self.inv[ej], pslot[ep]
+        self.etr = (ei > ej) != pflip[ep]
 
     def solve_batch(self, diag, off, b, check=True):
         """As :meth:`._sparse._BlockCholesky.solve_batch`, compiled: ``(x, ‖Hx − b‖₂, ok)``
