@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._sparse import BlockPattern, _host_solver
+from ._sparse import BlockPattern, _flat_batch, _host_solver
 
 
 class EdgeSystem(eqx.Module):
@@ -81,13 +81,8 @@ def solve_edges(
     add_idx = np.asarray(sys.add_idx, np.int64)
 
     def cb(*ops):
-        ops = [np.asarray(a) for a in ops]
-        lead = np.broadcast_shapes(*(a.shape[: a.ndim - k] for a, k in zip(ops, _CORE)))
+        lead, flat = _flat_batch(ops, _CORE)
         B = int(np.prod(lead))
-        flat = [
-            np.broadcast_to(a, lead + a.shape[a.ndim - k :]).reshape((B,) + a.shape[a.ndim - k :])
-            for a, k in zip(ops, _CORE)
-        ]
         skip = flat.pop().astype(bool)
         live = np.flatnonzero(~skip)
         if live.size == B:
@@ -115,10 +110,7 @@ def _host_solve(pattern: BlockPattern, add_idx: np.ndarray, ops, *, batched: boo
     from . import _block_kernels
 
     bc = pattern.block_cholesky()
-    with pattern._lock:
-        if bc._schedule is None:
-            bc._schedule = _block_kernels.Schedule(bc)
-    sched = bc._schedule
+    sched = bc.schedule()
     if batched and _block_kernels.available():
         return sched.solve_edges_batch(*ops[:4], add_idx, *ops[4:])
     if not batched and _host_solver() == "block":

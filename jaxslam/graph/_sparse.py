@@ -685,14 +685,9 @@ class _HostDirect:
             return last[1], last[3]
         A = None
         if backend == "block":
-            from . import _block_kernels
-
-            bc = self._pattern.block_cholesky()
-            with self._lock:
-                if bc._schedule is None:
-                    bc._schedule = _block_kernels.Schedule(bc)
+            sched = self._pattern.block_cholesky().schedule()
             # copies: the factor is kept (for the adjoint solve) beyond the callback's buffers
-            lu = _BlockFactor(bc._schedule, np.array(diag, np.float64), np.array(off, np.float64))
+            lu = _BlockFactor(sched, np.array(diag, np.float64), np.array(off, np.float64))
         else:
             self._scalar()
             data = vals[self.src]
@@ -817,6 +812,21 @@ def solve_direct(
     return _solve_direct(H, b, None, throw=throw)
 
 
+def _flat_batch(ops, core: tuple[int, ...]):
+    """A host callback's operands under ``vmap`` (``vmap_method="expand_dims"``: leading batch
+    axes, of size 1 where an operand is unbatched), ``core[k]`` the per-problem dimensions of
+    ``ops[k]``: ``(lead, flat)``, the broadcast leading shape and each operand broadcast to it
+    and flattened to one leading axis of ``prod(lead)`` members (views, not copies)."""
+    ops = [np.asarray(a) for a in ops]
+    lead = np.broadcast_shapes(*(a.shape[: a.ndim - k] for a, k in zip(ops, core)))
+    B = int(np.prod(lead))
+    flat = [
+        np.broadcast_to(a, lead + a.shape[a.ndim - k :]).reshape((B,) + a.shape[a.ndim - k :])
+        for a, k in zip(ops, core)
+    ]
+    return lead, flat
+
+
 def _solve_direct(
     H: BlockSparseMatrix, b, skip, *, throw: bool = False, check: bool = True
 ) -> SparseSolution:
@@ -856,12 +866,7 @@ def _solve_direct(
             x, rn, ok = host.solve_many(diag, off, rhs[None], skip[None], check)
             return np.asarray(x[0], dt), np.asarray(rn[0], dt), np.asarray(ok[0])
         # under vmap (expand_dims): leading batch axes, size 1 where an operand is unbatched
-        lead = np.broadcast_shapes(diag.shape[:-3], off.shape[:-3], rhs.shape[:-2], skip.shape)
-        B = int(np.prod(lead))
-        bd = lambda a, k: np.broadcast_to(a, lead + a.shape[a.ndim - k :]).reshape(
-            (B,) + a.shape[a.ndim - k :]
-        )
-        D, O, R, S = bd(diag, 3), bd(off, 3), bd(rhs, 2), bd(skip, 0)
+        lead, (D, O, R, S) = _flat_batch((diag, off, rhs, skip), (3, 3, 2, 0))
         if int(np.prod(diag.shape[:-3])) == 1 and int(np.prod(off.shape[:-3])) == 1:
             # one matrix, one or many right-hand sides (e.g. the block columns of marginals):
             # one factorisation (the host solver keeps its last factor), one pair of
@@ -1075,6 +1080,16 @@ class _BlockCholesky:
             by.append((_ri(o), *_starts(idx[o])))
         self._by_row_col = tuple(by)
         self._schedule = None  # the compiled kernels' flat schedule, built on first use
+        self._schedule_lock = threading.Lock()
+
+    def schedule(self):
+        """The numba kernels' flat schedule (:class:`._block_kernels.Schedule`), built once."""
+        from . import _block_kernels
+
+        with self._schedule_lock:
+            if self._schedule is None:
+                self._schedule = _block_kernels.Schedule(self)
+            return self._schedule
 
     # -- numeric (NumPy, float64, batch last) ---------------------------------------------------
 
@@ -1192,9 +1207,7 @@ class _BlockCholesky:
         if live.size < B:
             diag, off, b = np.asarray(diag)[live], np.asarray(off)[live], b[live]
         if _block_kernels.available():
-            if self._schedule is None:
-                self._schedule = _block_kernels.Schedule(self)
-            out = self._schedule.solve_batch(diag, off, b, check)
+            out = self.schedule().solve_batch(diag, off, b, check)
         else:
             out = self.solve_batch_numpy(diag, off, b, check)
         if live.size == B:
